@@ -1,0 +1,37 @@
+"""The ``pfp-rl`` command: one sub-command per module of this package.
+
+Each sub-command lives in ``pfp_rl/cli/<name>.py`` and defines ``add_parser(subparsers)``, which
+registers its parser and sets ``func`` to the function that runs it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+SUBCOMMANDS: tuple[str, ...] = ()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="pfp-rl",
+        description="Probabilistic future prediction for driving (Hu et al., ECCV 2020) on highway-env, "
+        "as TorchRL modules.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in SUBCOMMANDS:
+        importlib.import_module(f"pfp_rl.cli.{name}").add_parser(subparsers)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,404 @@
+"""Configuration: frozen nested dataclasses, one per part, with presets.
+
+Only :func:`pfp_rl.model.build_model` reads the config tree; modules take explicit keyword
+arguments. Every field is validated in ``__post_init__`` with the offending value in the message.
+
+Examples:
+    >>> from pfp_rl.config import PFPConfig
+    >>> cfg = PFPConfig.preset("debug")
+    >>> cfg.data.sequence_length == cfg.data.past_frames + cfg.data.future_frames
+    True
+    >>> cfg = cfg.replace(dynamics={"model": "convgru"})
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+TemporalModelName = Literal["temporal_block", "res3d", "convgru", "s3d", "static"]
+TEMPORAL_MODELS: tuple[str, ...] = ("temporal_block", "res3d", "convgru", "s3d", "static")
+# Appendix A.3: which 3D convolutions a Temporal Block has and whether it pools global context.
+TEMPORAL_BLOCK_ABLATIONS: dict[str, dict[str, bool]] = {
+    "i": dict(horizontal_motion=False, vertical_motion=False, global_context=False),
+    "ii": dict(horizontal_motion=True, vertical_motion=False, global_context=False),
+    "iii": dict(horizontal_motion=False, vertical_motion=True, global_context=False),
+    "iv": dict(horizontal_motion=True, vertical_motion=True, global_context=False),
+    "v": dict(horizontal_motion=True, vertical_motion=True, global_context=True),
+}
+PRESETS: tuple[str, ...] = ("debug", "cpu", "paper")
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+def _positive_ints(name: str, values: tuple[int, ...], *, allow_empty: bool = False) -> None:
+    _check(
+        isinstance(values, tuple) and (allow_empty or len(values) > 0)
+        and all(isinstance(v, int) and v > 0 for v in values),
+        f"{name} must be a {'possibly empty ' if allow_empty else 'non-empty '}tuple of positive "
+        f"ints, got {values!r}.",
+    )
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """What the model expects of a sample: image size, label classes and its time needs."""
+
+    image_size: tuple[int, int] = (64, 64)
+    """(H, W) of the bird's-eye input image and of every label."""
+    num_classes: int = 6
+    """Segmentation classes, see ``pfp_rl.envs.bev.CLASSES``."""
+    past_frames: int = 5
+    """T: frames of past context including the present one (paper: 5 = 1 s at 5 Hz)."""
+    future_frames: int = 10
+    """N_f: future frames to predict (paper: 10 = 2 s at 5 Hz)."""
+    control_horizon: int = 5
+    """N_c: future steps of the linearly extrapolated control loss (not given by the paper)."""
+    num_commands: int = 4
+    """High-level commands, see ``pfp_rl.envs.expert.COMMANDS``."""
+
+    def __post_init__(self) -> None:
+        _positive_ints("data.image_size", tuple(self.image_size))
+        _check(len(self.image_size) == 2, f"data.image_size must be (H, W), got {self.image_size!r}.")
+        _check(self.num_classes >= 2, f"data.num_classes must be >= 2, got {self.num_classes}.")
+        _check(self.past_frames >= 1, f"data.past_frames must be >= 1, got {self.past_frames}.")
+        _check(self.future_frames >= 1, f"data.future_frames must be >= 1, got {self.future_frames}.")
+        _check(
+            1 <= self.control_horizon <= self.future_frames + 1,
+            f"data.control_horizon must be in [1, future_frames + 1 = {self.future_frames + 1}], "
+            f"got {self.control_horizon}.",
+        )
+        _check(self.num_commands >= 1, f"data.num_commands must be >= 1, got {self.num_commands}.")
+
+    @property
+    def sequence_length(self) -> int:
+        """S = T + N_f: consecutive frames of one episode in a training sample."""
+        return self.past_frames + self.future_frames
+
+    @property
+    def present_index(self) -> int:
+        """Index of the present frame t inside a sample: T - 1."""
+        return self.past_frames - 1
+
+    @property
+    def future_offsets(self) -> tuple[int, ...]:
+        """J = {nT | 0 <= n <= floor(N_f / T)} U {N_f} (paper section 3.4), relative to t."""
+        t, n_f = self.past_frames, self.future_frames
+        return tuple(sorted({n * t for n in range(n_f // t + 1)} | {n_f}))
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """Per-frame CNN encoder (section 3.1), a stand-in for the paper's pre-trained encoders."""
+
+    stage_channels: tuple[int, ...] = (16, 32, 64)
+    """Channels of each stage; every stage halves the resolution (features at 1 / 2**len)."""
+    blocks_per_stage: int = 1
+    """Residual blocks after each strided convolution."""
+    out_channels: int = 64
+    """C: channels of the perception features x_t."""
+    motion: bool = True
+    """Add a motion branch on consecutive frame pairs (stands in for PWC-Net features)."""
+    motion_channels: int = 16
+    """Channels of the motion branch, concatenated to the semantic features."""
+
+    def __post_init__(self) -> None:
+        _positive_ints("perception.stage_channels", self.stage_channels)
+        _check(self.blocks_per_stage >= 0, f"perception.blocks_per_stage must be >= 0, got {self.blocks_per_stage}.")
+        _check(self.out_channels > 0, f"perception.out_channels must be > 0, got {self.out_channels}.")
+        _check(self.motion_channels > 0, f"perception.motion_channels must be > 0, got {self.motion_channels}.")
+
+    @property
+    def downsample(self) -> int:
+        return 2 ** len(self.stage_channels)
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Temporal model Y (section 3.2, appendix A.2)."""
+
+    model: str = "temporal_block"
+    """One of ``TEMPORAL_MODELS``: the Temporal Block or a comparison model of Table 1."""
+    channels: tuple[int, ...] = (80, 88, 96, 104)
+    """Output channels of each temporal block (paper: 4 blocks, growing by alpha = 8)."""
+    kernel: tuple[int, int, int] = (2, 3, 3)
+    """(k_t, k_s, k_s) of the 3D convolutions."""
+    residual_convs: int = 4
+    """2D residual convolutions between consecutive temporal blocks (paper: 4)."""
+    ablation: str = "v"
+    """Temporal Block variant of appendix A.3, one of ``TEMPORAL_BLOCK_ABLATIONS`` ("v" = ours)."""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.model in TEMPORAL_MODELS,
+            f"Unknown temporal model {self.model!r}; expected one of {TEMPORAL_MODELS}.",
+        )
+        _positive_ints("dynamics.channels", self.channels)
+        _positive_ints("dynamics.kernel", tuple(self.kernel))
+        _check(len(self.kernel) == 3, f"dynamics.kernel must be (k_t, k_s, k_s), got {self.kernel!r}.")
+        _check(self.residual_convs >= 0, f"dynamics.residual_convs must be >= 0, got {self.residual_convs}.")
+        _check(
+            self.ablation in TEMPORAL_BLOCK_ABLATIONS,
+            f"Unknown Temporal Block ablation {self.ablation!r}; expected one of "
+            f"{tuple(TEMPORAL_BLOCK_ABLATIONS)}.",
+        )
+        _check(
+            self.ablation == "v" or self.model == "temporal_block",
+            f"dynamics.ablation={self.ablation!r} applies to the Temporal Block only, got model={self.model!r}; "
+            "use ablation='v' with the comparison models.",
+        )
+
+    @property
+    def out_channels(self) -> int:
+        """C_d: channels of the dynamics features z_t."""
+        return self.channels[-1]
+
+    @property
+    def receptive_field(self) -> int | None:
+        """Frames each output sees (None for the recurrent ConvGRU, which sees all the past)."""
+        if self.model == "static":
+            return 1
+        if self.model == "convgru":
+            return None
+        # A residual 3D block (Hara et al.) holds two temporal convolutions.
+        convs_per_block = 2 if self.model == "res3d" else 1
+        return 1 + convs_per_block * len(self.channels) * (self.kernel[0] - 1)
+
+
+@dataclass(frozen=True)
+class DistributionConfig:
+    """Present and future diagonal Gaussians (section 3.4)."""
+
+    probabilistic: bool = True
+    """False gives the deterministic model: the future predictor's input is u = 0."""
+    latent_dim: int = 16
+    """L (paper: 16)."""
+    channels: tuple[int, ...] = (52, 52)
+    """Channels of the stride-2 residual convolutions (paper: [52, 52])."""
+    min_scale: float = 1e-4
+    """Floor on sigma, so the KL and the entropy stay finite."""
+
+    def __post_init__(self) -> None:
+        _check(self.latent_dim > 0, f"distribution.latent_dim must be > 0, got {self.latent_dim}.")
+        _positive_ints("distribution.channels", self.channels)
+        _check(self.min_scale > 0, f"distribution.min_scale must be > 0, got {self.min_scale}.")
+
+
+@dataclass(frozen=True)
+class FutureConfig:
+    """Future predictor G (section 3.3)."""
+
+    layers: int = 5
+    """D: repeats of [ConvGRU + residual convs] (paper: 5)."""
+    residual_convs: int = 3
+    """Spatial residual convolutions after each ConvGRU (paper: 3)."""
+    action_conditioning: bool = False
+    """Our extension for planning: concatenate each future step's action to the GRU input."""
+    action_dim: int = 2
+    """Size of the action, (acceleration, steering)."""
+
+    def __post_init__(self) -> None:
+        _check(self.layers >= 1, f"future.layers must be >= 1, got {self.layers}.")
+        _check(self.residual_convs >= 0, f"future.residual_convs must be >= 0, got {self.residual_convs}.")
+        _check(self.action_dim >= 1, f"future.action_dim must be >= 1, got {self.action_dim}.")
+
+
+@dataclass(frozen=True)
+class DecoderConfig:
+    """Segmentation / depth / flow decoders (appendix A.2)."""
+
+    channels: tuple[int, int, int] = (32, 32, 16)
+    """Two upsampling convolutions and one convolution (paper: 32, 32, 16)."""
+
+    def __post_init__(self) -> None:
+        _positive_ints("decoder.channels", tuple(self.channels))
+        _check(len(self.channels) == 3, f"decoder.channels must have 3 entries, got {self.channels!r}.")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """Control head C (section 3.5) with one branch per command."""
+
+    conv_channels: tuple[int, ...] = (64, 32)
+    """Stride-2 convolutions compressing z_t (paper: [64, 32])."""
+    trunk: tuple[int, ...] = (1024, 512, 256)
+    """Shared dense layers (the paper's first dense layers)."""
+    branch: tuple[int, ...] = (128, 64, 32, 16)
+    """Dense layers of each command branch, followed by a final layer to 4 outputs."""
+
+    def __post_init__(self) -> None:
+        _positive_ints("control.conv_channels", self.conv_channels)
+        _positive_ints("control.trunk", self.trunk, allow_empty=True)
+        _positive_ints("control.branch", self.branch, allow_empty=True)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights and discounts (section 3.6); defaults are the paper's."""
+
+    gamma_future: float = 0.6
+    lambda_segmentation: float = 1.0
+    lambda_depth: float = 1.0
+    lambda_flow: float = 0.5
+    lambda_future_prediction: float = 1.0
+    lambda_probabilistic: float = 0.005
+    gamma_control: float = 0.7
+    lambda_control: float = 1.0
+    top_k_ratio: float = 0.25
+    """Fraction of hardest pixels kept by the top-k cross-entropy (not given by the paper)."""
+    flow_huber_delta: float = 1.0
+    """Huber threshold of the flow loss, in pixels."""
+
+    def __post_init__(self) -> None:
+        for name in ("gamma_future", "gamma_control"):
+            value = getattr(self, name)
+            _check(0 < value <= 1, f"loss.{name} must be in (0, 1], got {value}.")
+        _check(0 < self.top_k_ratio <= 1, f"loss.top_k_ratio must be in (0, 1], got {self.top_k_ratio}.")
+        _check(self.flow_huber_delta > 0, f"loss.flow_huber_delta must be > 0, got {self.flow_huber_delta}.")
+        for f in dataclasses.fields(self):
+            if f.name.startswith("lambda_"):
+                _check(getattr(self, f.name) >= 0, f"loss.{f.name} must be >= 0, got {getattr(self, f.name)}.")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation (appendix A.2: Adam, lr 3e-4)."""
+
+    lr: float = 3e-4
+    batch_size: int = 8
+    steps: int = 2000
+    grad_clip: float = 5.0
+    pretrain_steps: int = 0
+    """Single-frame perception pre-training steps before the encoder is frozen (0 = skip)."""
+    eval_every: int = 500
+    checkpoint_every: int = 500
+    log_every: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}.")
+        for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every"):
+            _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}.")
+        _check(self.grad_clip > 0, f"train.grad_clip must be > 0, got {self.grad_clip}.")
+        _check(self.pretrain_steps >= 0, f"train.pretrain_steps must be >= 0, got {self.pretrain_steps}.")
+
+
+@dataclass(frozen=True)
+class PFPConfig:
+    """The whole model, its data needs, losses and training."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    distribution: DistributionConfig = field(default_factory=DistributionConfig)
+    future: FutureConfig = field(default_factory=FutureConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        h, w = self.data.image_size
+        down = self.perception.downsample
+        _check(
+            h % down == 0 and w % down == 0,
+            f"data.image_size {self.data.image_size} must be divisible by the perception "
+            f"downsampling {down} (2 ** len(perception.stage_channels)); pick e.g. "
+            f"{(max(down, h // down * down), max(down, w // down * down))}.",
+        )
+        _check(
+            h // down >= 4 and w // down >= 4,
+            f"perception features of {h // down}x{w // down} are too small for the distributions' "
+            f"two stride-2 convolutions; use a larger image or fewer perception stages.",
+        )
+
+    @property
+    def feature_size(self) -> tuple[int, int]:
+        """(h, w) of perception and dynamics features."""
+        down = self.perception.downsample
+        return self.data.image_size[0] // down, self.data.image_size[1] // down
+
+    @staticmethod
+    def preset(name: str) -> PFPConfig:
+        """The ``debug`` (tiny, tests), ``cpu`` (2 CPU cores, 64x64) or ``paper`` config."""
+        if name not in _PRESET_FACTORIES:
+            raise ValueError(f"Unknown preset {name!r}; expected one of {PRESETS}.")
+        return _PRESET_FACTORIES[name]()
+
+    def replace(self, **parts: dict[str, Any] | Any) -> PFPConfig:
+        """A copy with some fields changed: ``cfg.replace(dynamics={"model": "s3d"})``."""
+        changes = {}
+        for key, value in parts.items():
+            current = getattr(self, key)
+            changes[key] = dataclasses.replace(current, **value) if isinstance(value, dict) else value
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PFPConfig:
+        """Inverse of :meth:`to_dict` (lists from JSON become tuples)."""
+        parts = {}
+        for f in dataclasses.fields(cls):
+            if f.name not in d:
+                continue
+            if f.name == "name":
+                parts["name"] = d["name"]
+                continue
+            part_cls = f.default_factory  # type: ignore[misc]
+            known = {g.name for g in dataclasses.fields(part_cls)}
+            unknown = set(d[f.name]) - known
+            _check(not unknown, f"Unknown fields {sorted(unknown)} in config part {f.name!r}.")
+            parts[f.name] = part_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d[f.name].items()})
+        return cls(**parts)
+
+
+def _debug() -> PFPConfig:
+    return PFPConfig(
+        name="debug",
+        data=DataConfig(image_size=(32, 32), past_frames=3, future_frames=4, control_horizon=3),
+        perception=PerceptionConfig(stage_channels=(8, 16), out_channels=16, motion_channels=4),
+        dynamics=DynamicsConfig(channels=(12, 16), residual_convs=1),
+        distribution=DistributionConfig(latent_dim=4, channels=(8, 8)),
+        future=FutureConfig(layers=2, residual_convs=1),
+        decoder=DecoderConfig(channels=(8, 8, 4)),
+        control=ControlConfig(conv_channels=(8, 8), trunk=(32,), branch=(16,)),
+        train=TrainConfig(batch_size=2, steps=4, eval_every=2, checkpoint_every=2, log_every=1),
+    )
+
+
+def _cpu() -> PFPConfig:
+    return PFPConfig(
+        name="cpu",
+        data=DataConfig(image_size=(64, 64), past_frames=5, future_frames=10, control_horizon=5),
+        perception=PerceptionConfig(stage_channels=(16, 32, 64), out_channels=64, motion_channels=16),
+        dynamics=DynamicsConfig(channels=(32, 36, 40, 44), residual_convs=1),
+        distribution=DistributionConfig(latent_dim=16, channels=(32, 32)),
+        future=FutureConfig(layers=3, residual_convs=1),
+        decoder=DecoderConfig(channels=(16, 16, 8)),
+        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16)),
+        train=TrainConfig(batch_size=8, steps=2000, eval_every=250, checkpoint_every=250, log_every=25),
+    )
+
+
+def _paper() -> PFPConfig:
+    return PFPConfig(
+        name="paper",
+        data=DataConfig(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),
+        perception=PerceptionConfig(stage_channels=(64, 128, 256), blocks_per_stage=2, out_channels=128,
+                                    motion_channels=32),
+        dynamics=DynamicsConfig(channels=(80, 88, 96, 104), residual_convs=4),
+        distribution=DistributionConfig(latent_dim=16, channels=(52, 52)),
+        future=FutureConfig(layers=5, residual_convs=3),
+        decoder=DecoderConfig(channels=(32, 32, 16)),
+        control=ControlConfig(),
+        train=TrainConfig(batch_size=4, steps=200_000, eval_every=5000, checkpoint_every=5000, log_every=100),
+    )
+
+
+_PRESET_FACTORIES = {"debug": _debug, "cpu": _cpu, "paper": _paper}

@@ -1,0 +1,68 @@
+"""Every TensorDict key pfp_rl reads or writes, defined once.
+
+Stored per time step in the expert replay buffer (sampled as ``[B, S]`` and then
+viewed as batch ``[B]`` with time as the first feature dim, see ``pfp_rl.data``):
+
+==============================  ===========  ==========================================
+key                             dtype        shape per step
+==============================  ===========  ==========================================
+``PIXELS``                      uint8        [3, H, W]   the model's input image
+``SEGMENTATION``                int64        [H, W]      class index, ``pfp_rl.envs.bev.CLASSES``
+``DEPTH`` / ``DEPTH_VALID``     float / bool [1, H, W]   free-space range in metres
+``FLOW`` / ``FLOW_VALID``       float / bool [2, H, W] / [1, H, W]  displacement to next frame, px
+``SPEED``, ``STEERING``         float        [1]         m/s, rad (front-wheel angle)
+``ACCELERATION``                float        [1]         m/s^2
+``ACTION``                      float        [2]         (acceleration, steering) normalised to [-1, 1]
+``COMMAND``                     int64        []          high-level command index
+``EPISODE``                     int64        []          episode id, the replay slice key
+==============================  ===========  ==========================================
+
+Model outputs, with batch dims ``[*]`` (time lives in the feature dims):
+``FEATURES`` [*, S, C, h, w], ``DYNAMICS`` [*, S, Cd, h, w], ``PRESENT_LOC``/``PRESENT_SCALE``
+[*, L], ``FUTURE_LOC``/``FUTURE_SCALE`` [*, L], ``LATENT`` [*, L], ``PRED_SEGMENTATION``
+[*, N_f, K, H, W] (logits), ``PRED_DEPTH`` [*, N_f, 1, H, W], ``PRED_FLOW`` [*, N_f, 2, H, W],
+``CONTROL_*`` [*, 1].
+"""
+from __future__ import annotations
+
+# Stored data ---------------------------------------------------------------
+PIXELS = "pixels"
+LABELS = "labels"
+SEGMENTATION = (LABELS, "segmentation")
+DEPTH = (LABELS, "depth")
+DEPTH_VALID = (LABELS, "depth_valid")
+FLOW = (LABELS, "flow")
+FLOW_VALID = (LABELS, "flow_valid")
+SPEED = "speed"
+STEERING = "steering"
+ACCELERATION = "acceleration"
+ACTION = "action"
+COMMAND = "command"
+MANOEUVRE = "manoeuvre"
+EPISODE = "episode"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+REWARD = "reward"
+NEXT = "next"
+
+# Model outputs -------------------------------------------------------------
+FEATURES = "features"
+DYNAMICS = "dynamics"
+PRESENT_LOC = ("present", "loc")
+PRESENT_SCALE = ("present", "scale")
+FUTURE_LOC = ("future", "loc")
+FUTURE_SCALE = ("future", "scale")
+LATENT = "latent"
+PREDICTION = "prediction"
+PRED_SEGMENTATION = (PREDICTION, "segmentation")
+PRED_DEPTH = (PREDICTION, "depth")
+PRED_FLOW = (PREDICTION, "flow")
+CONTROL = "control"
+CONTROL_SPEED = (CONTROL, "speed")
+CONTROL_ACCELERATION = (CONTROL, "acceleration")
+CONTROL_STEERING = (CONTROL, "steering")
+CONTROL_STEERING_RATE = (CONTROL, "steering_rate")
+
+# World-model env state -----------------------------------------------------
+HIDDEN = "hidden"  # future predictor recurrent state g_t^{t+i}, [*, D, Cd, h, w]

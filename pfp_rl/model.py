@@ -1,0 +1,312 @@
+"""The one place where TensorDict keys are attached to the network: :func:`build_model`.
+
+The assembled :class:`PFPModel` is a ``TensorDictSequential``::
+
+    pixels ─► perception ─► features ─► dynamics ─► dynamics ─┬─► present (loc, scale)
+                                                             ├─► future  (loc, scale)   [source "future"]
+                                                             │        │
+                                        latent ◄─ sampler ◄──┴────────┘   (or injected, or 0)
+    (dynamics[t], latent, action?) ─► future predictor ─► future_features ─► decoders ─► prediction
+    (dynamics[t], command[t])      ─► control head     ─► control
+
+Where the latent comes from is chosen explicitly, never through ``self.training``:
+``"future"`` (training: sample from F, which sees the observed future), ``"present"`` (inference:
+sample from P) or ``"none"`` (the deterministic model: u = 0). ``set_interaction_type`` picks a
+random sample (default) or the mean. A ``"latent"`` already in the input is respected, so a caller
+can fix the future.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import (
+    InteractionType,
+    ProbabilisticTensorDictModule,
+    TensorDictModule,
+    TensorDictModuleBase,
+    TensorDictSequential,
+)
+from torch import nn
+from torchrl.modules import IndependentNormal
+
+from pfp_rl import keys
+from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, PFPConfig
+from pfp_rl.models.control import ControlHead
+from pfp_rl.models.decoders import FutureDecoders
+from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
+from pfp_rl.models.dynamics import Dynamics
+from pfp_rl.models.future import FuturePredictor
+from pfp_rl.models.perception import PerceptionEncoder
+
+LatentSource = Literal["future", "present", "none"]
+LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
+FUTURE_FEATURES = "future_features"
+
+
+class FutureRollout(nn.Module):
+    """Runs G from the present dynamics feature for N_f steps.
+
+    Shapes:
+        dynamics [*, S, C_d, h, w], latent [*, L], action [*, S, A] (only if action-conditioned)
+        -> future features [*, N_f, C_d, h, w]; the action of future step i is the one taken at
+        frame t + i - 1.
+    """
+
+    def __init__(self, predictor: FuturePredictor, *, present_index: int, future_frames: int) -> None:
+        super().__init__()
+        self.predictor = predictor
+        self.present_index = present_index
+        self.future_frames = future_frames
+
+    def forward(self, dynamics: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        t = self.present_index
+        actions = None
+        if action is not None:
+            actions = action[..., t : t + self.future_frames, :]
+            if actions.shape[-2] < self.future_frames:
+                raise ValueError(
+                    f"An action-conditioned rollout of {self.future_frames} steps needs actions for frames "
+                    f"{t}..{t + self.future_frames - 1}; got 'action' of shape {tuple(action.shape)}."
+                )
+        return self.predictor.rollout(latent, dynamics[..., t, :, :, :], steps=self.future_frames, actions=actions)
+
+
+class PresentControl(nn.Module):
+    """The control head on z_t with the present frame's command.
+
+    Shapes:
+        dynamics [*, S, C_d, h, w], command [*, S] or [*] -> 4 tensors [*, 1]
+    """
+
+    def __init__(self, head: ControlHead, *, present_index: int) -> None:
+        super().__init__()
+        self.head = head
+        self.present_index = present_index
+
+    def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        lead = dynamics.shape[:-4]
+        if command.shape == (*lead, dynamics.shape[-4]):
+            command = command[..., self.present_index]
+        out = self.head(dynamics[..., self.present_index, :, :, :], command)
+        return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
+
+
+class _Optional(TensorDictModuleBase):
+    """Runs the wrapped module only when ``active``: views of one model share the weights."""
+
+    def __init__(self, module: TensorDictModule, *, active: bool) -> None:
+        super().__init__()
+        self.module = module
+        self.active = active
+        self.in_keys = module.in_keys
+        self.out_keys = module.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.module(tensordict) if self.active else tensordict
+
+
+class LatentSampler(TensorDictModuleBase):
+    """Writes ``"latent"`` [*, L]: respects an injected one, else draws it from ``source``.
+
+    ``"none"`` always writes zeros (the deterministic model ignores any injected latent).
+    """
+
+    def __init__(self, source: LatentSource, *, latent_dim: int) -> None:
+        super().__init__()
+        if source not in LATENT_SOURCES:
+            raise ValueError(f"Unknown latent source {source!r}; expected one of {LATENT_SOURCES}.")
+        self.source = source
+        self.latent_dim = latent_dim
+        self.in_keys = [] if source == "none" else [(source, "loc"), (source, "scale")]
+        self.out_keys = [keys.LATENT]
+        self.sampler = None
+        if source != "none":
+            self.sampler = ProbabilisticTensorDictModule(
+                in_keys={"loc": (source, "loc"), "scale": (source, "scale")},
+                out_keys=[keys.LATENT],
+                distribution_class=IndependentNormal,
+                default_interaction_type=InteractionType.RANDOM,
+            )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead = tensordict.get(keys.DYNAMICS).shape[:-4]
+        if self.sampler is None:
+            zeros = torch.zeros(*lead, self.latent_dim, device=tensordict.device or tensordict.get(keys.DYNAMICS).device)
+            return tensordict.set(keys.LATENT, zeros)
+        if keys.LATENT in tensordict.keys():
+            latent = tensordict.get(keys.LATENT)
+            if latent.shape != (*lead, self.latent_dim):
+                raise ValueError(
+                    f"Injected 'latent' must have shape {(*lead, self.latent_dim)}, got {tuple(latent.shape)}."
+                )
+            return tensordict
+        missing = [k for k in self.in_keys if k not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise ValueError(f"Latent source {self.source!r} needs {missing}, which the model did not compute.")
+        return self.sampler(tensordict)
+
+
+class PFPModel(TensorDictSequential):
+    """The assembled network. Build it with :func:`build_model`.
+
+    Attributes:
+        config: the :class:`~pfp_rl.config.PFPConfig` it was built from.
+        latent_source: where the latent comes from in this view.
+        parts: the plain ``nn.Module`` of each part, by name.
+    """
+
+    def __init__(self, config: PFPConfig, parts: dict[str, nn.Module], latent_source: LatentSource) -> None:
+        if not config.distribution.probabilistic:
+            latent_source = "none"
+        elif latent_source not in LATENT_SOURCES:
+            raise ValueError(f"Unknown latent source {latent_source!r}; expected one of {LATENT_SOURCES}.")
+        stages = _stages(config, parts, latent_source)
+        super().__init__(*stages)
+        self.config = config
+        self.latent_source = latent_source
+        self._parts = dict(parts)
+
+    @property
+    def parts(self) -> dict[str, nn.Module]:
+        return dict(self._parts)
+
+    @property
+    def probabilistic(self) -> bool:
+        return self.config.distribution.probabilistic
+
+    def with_latent_source(self, source: LatentSource) -> PFPModel:
+        """A view of this model, sharing every weight, that draws the latent from ``source``.
+
+        A deterministic model (``config.distribution.probabilistic=False``) always uses ``"none"``.
+        """
+        return PFPModel(self.config, self._parts, source)
+
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
+        return super().forward(tensordict, *args, **kwargs)
+
+
+def check_model_input(tensordict: TensorDictBase, config: PFPConfig, *, needs_future: bool) -> None:
+    """Raise a ValueError that says what to pass when ``tensordict`` cannot feed the model."""
+    data = config.data
+    required = [keys.PIXELS, keys.COMMAND] + ([keys.ACTION] if config.future.action_conditioning else [])
+    present = set(tensordict.keys(include_nested=True))
+    missing = [k for k in required if k not in present]
+    if missing:
+        raise ValueError(
+            f"The model input is missing {missing}; it holds {sorted(map(str, present))}. Pass 'pixels' "
+            f"[*, S, 3, H, W], 'command' [*, S] (and 'action' [*, S, 2] when action-conditioned)."
+        )
+    pixels = tensordict.get(keys.PIXELS)
+    h, w = data.image_size
+    if pixels.ndim < 4 or tuple(pixels.shape[-3:]) != (3, h, w):
+        raise ValueError(
+            f"'pixels' must be [*, S, 3, {h}, {w}] for this config, got {tuple(pixels.shape)}. Collect data "
+            f"at image size {h}x{w} or build the model with a matching data.image_size."
+        )
+    needed = data.sequence_length if needs_future else data.past_frames
+    if pixels.shape[-4] < needed:
+        raise ValueError(
+            f"'pixels' holds {pixels.shape[-4]} frames but this model needs at least {needed} "
+            f"({'T + N_f' if needs_future else 'T'} = {needed}: past_frames={data.past_frames}, "
+            f"future_frames={data.future_frames}); sample longer sequences."
+        )
+
+
+def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource) -> list[TensorDictModuleBase]:
+    data = config.data
+    stages: list[TensorDictModuleBase] = [
+        TensorDictModule(parts["perception"], in_keys=[keys.PIXELS], out_keys=[keys.FEATURES]),
+        TensorDictModule(parts["dynamics"], in_keys=[keys.FEATURES], out_keys=[keys.DYNAMICS]),
+    ]
+    if config.distribution.probabilistic:
+        stages.append(
+            _Optional(
+                TensorDictModule(parts["present"], in_keys=[keys.DYNAMICS],
+                                 out_keys=[keys.PRESENT_LOC, keys.PRESENT_SCALE]),
+                active=True,
+            )
+        )
+        stages.append(
+            _Optional(
+                TensorDictModule(parts["future"], in_keys=[keys.DYNAMICS], out_keys=[keys.FUTURE_LOC, keys.FUTURE_SCALE]),
+                active=source == "future",
+            )
+        )
+    stages.append(LatentSampler(source, latent_dim=config.distribution.latent_dim))
+    rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])
+    stages += [
+        TensorDictModule(
+            FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
+            in_keys=rollout_keys,
+            out_keys=[FUTURE_FEATURES],
+        ),
+        TensorDictModule(
+            parts["decoders"], in_keys=[FUTURE_FEATURES],
+            out_keys=[keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW],
+        ),
+        TensorDictModule(
+            PresentControl(parts["control"], present_index=data.present_index),
+            in_keys=[keys.DYNAMICS, keys.COMMAND],
+            out_keys=[keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,
+                      keys.CONTROL_STEERING_RATE],
+        ),
+    ]
+    return stages
+
+
+def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
+    """The plain ``nn.Module`` of every part, built from the config."""
+    data, dist = config.data, config.distribution
+    perception = PerceptionEncoder(
+        stage_channels=config.perception.stage_channels,
+        blocks_per_stage=config.perception.blocks_per_stage,
+        out_channels=config.perception.out_channels,
+        motion=config.perception.motion,
+        motion_channels=config.perception.motion_channels,
+    )
+    dyn = config.dynamics
+    dynamics = Dynamics(
+        config.perception.out_channels, dyn.channels, model=dyn.model, kernel=tuple(dyn.kernel),
+        residual_convs=dyn.residual_convs, **TEMPORAL_BLOCK_ABLATIONS[dyn.ablation],
+    )
+    c_d = dyn.out_channels
+    parts: dict[str, nn.Module] = {"perception": perception, "dynamics": dynamics}
+    if dist.probabilistic:
+        head = dict(latent_dim=dist.latent_dim, channels=dist.channels, min_scale=dist.min_scale)
+        parts["present"] = PresentDistribution(c_d, present_index=data.present_index, **head)
+        parts["future"] = FutureDistribution(c_d, present_index=data.present_index, offsets=data.future_offsets,
+                                             **head)
+    parts["predictor"] = FuturePredictor(
+        c_d, latent_dim=dist.latent_dim, layers=config.future.layers, residual_convs=config.future.residual_convs,
+        action_dim=config.future.action_dim if config.future.action_conditioning else 0,
+    )
+    parts["decoders"] = FutureDecoders(c_d, num_classes=data.num_classes, channels=tuple(config.decoder.channels),
+                                       output_size=tuple(data.image_size))
+    parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=config.control.conv_channels,
+                                   trunk=config.control.trunk, branch=config.control.branch)
+    return parts
+
+
+def build_model(config: PFPConfig | str, *, latent_source: LatentSource = "present") -> PFPModel:
+    """Build the network of ``config`` (a :class:`PFPConfig` or a preset name).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> model = build_model("debug").eval()
+        >>> td = TensorDict({"pixels": torch.zeros(2, 3, 3, 32, 32, dtype=torch.uint8),
+        ...                  "command": torch.zeros(2, 3, dtype=torch.long)}, batch_size=[2])
+        >>> model(td)["prediction", "segmentation"].shape
+        torch.Size([2, 4, 6, 32, 32])
+    """
+    if isinstance(config, str):
+        config = PFPConfig.preset(config)
+    return PFPModel(config, build_parts(config), latent_source)
+
+
+def parameter_counts(model: PFPModel) -> dict[str, int]:
+    """Trainable parameters of each part, by name."""
+    return {name: sum(p.numel() for p in part.parameters()) for name, part in model.parts.items()}

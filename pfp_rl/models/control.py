@@ -1,0 +1,80 @@
+"""Control head C (section 3.5) with conditional-imitation branches (Codevilla et al. 2018).
+
+z_t is compressed by stride-2 convolutions and pooled, then shared dense layers feed one branch per
+high-level command; the branch of the given command regresses (v, v_dot, theta, theta_dot).
+
+Departure from the paper: its dense stack [1024, 512, 256, 128, 64, 32, 16, 4] has no command
+input; to follow a route we split it into a shared trunk and one branch per command. The spatial
+map is average-pooled before the dense layers (the paper does not say how it flattens), which keeps
+the head's size independent of the image resolution.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pfp_rl.models.layers import ConvBnReLU, flatten_batch, unflatten_batch
+
+CONTROL_OUTPUTS: tuple[str, ...] = ("speed", "acceleration", "steering", "steering_rate")
+
+
+def _mlp(in_features: int, widths: tuple[int, ...]) -> tuple[nn.Sequential, int]:
+    layers: list[nn.Module] = []
+    for width in widths:
+        layers += [nn.Linear(in_features, width), nn.ReLU(inplace=True)]
+        in_features = width
+    return nn.Sequential(*layers), in_features
+
+
+class ControlHead(nn.Module):
+    """From the present dynamics feature and a command to (v, v_dot, theta, theta_dot).
+
+    Args:
+        in_channels: C_d.
+        num_commands: number of command branches.
+        conv_channels: stride-2 convolutions (paper: 64, 32).
+        trunk: shared dense layers.
+        branch: dense layers of each command branch, before the final layer to 4 outputs.
+
+    Shapes:
+        z: [*, C_d, h, w], command: [*] int64 -> [*, 4] (speed, acceleration, steering, steering_rate)
+    """
+
+    def __init__(
+        self, in_channels: int, *, num_commands: int, conv_channels: tuple[int, ...], trunk: tuple[int, ...],
+        branch: tuple[int, ...],
+    ) -> None:
+        super().__init__()
+        convs: list[nn.Module] = []
+        previous = in_channels
+        for c in conv_channels:
+            convs.append(ConvBnReLU(previous, c, stride=2))
+            previous = c
+        self.encoder = nn.Sequential(*convs, nn.AdaptiveAvgPool2d(1), nn.Flatten())
+        self.trunk, features = _mlp(previous, trunk)
+        self.num_commands = num_commands
+        self.branches = nn.ModuleList()
+        for _ in range(num_commands):
+            body, width = _mlp(features, branch)
+            self.branches.append(nn.Sequential(body, nn.Linear(width, len(CONTROL_OUTPUTS))))
+
+    def forward_all(self, z: torch.Tensor) -> torch.Tensor:
+        """Outputs of every branch: [*, C_d, h, w] -> [*, num_commands, 4]."""
+        flat, lead = flatten_batch(z, 3)
+        shared = self.trunk(self.encoder(flat))
+        return unflatten_batch(torch.stack([b(shared) for b in self.branches], dim=1), lead)
+
+    def forward(self, z: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        lead = z.shape[:-3]
+        if command.shape != lead:
+            raise ValueError(
+                f"command must have the batch shape {tuple(lead)} of z, got {tuple(command.shape)}."
+            )
+        if command.numel() and (int(command.min()) < 0 or int(command.max()) >= self.num_commands):
+            raise ValueError(
+                f"command values must be in [0, {self.num_commands}), got values in "
+                f"[{int(command.min())}, {int(command.max())}]; see pfp_rl.envs.expert.COMMANDS."
+            )
+        outputs = self.forward_all(z)
+        index = command.long()[..., None, None].expand(*lead, 1, outputs.shape[-1])
+        return outputs.gather(-2, index).squeeze(-2)

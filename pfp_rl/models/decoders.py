@@ -1,0 +1,85 @@
+"""Decoders from spatial features to dense outputs (appendix A.2).
+
+Each decoder is two upsampling convolutions (x2 bilinear then 3x3 conv, c=32), a 3x3 conv (c=16),
+a final 1x1 conv without activation and a bilinear interpolation to the image resolution. All
+future frames are decoded in one call: leading dims are folded into the batch.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pfp_rl.models.layers import ConvBnReLU, flatten_batch, unflatten_batch
+
+
+class Decoder(nn.Module):
+    """One dense head.
+
+    Args:
+        in_channels: channels of the input features.
+        out_channels: channels of the output map.
+        channels: (c_up1, c_up2, c_conv) (paper: 32, 32, 16).
+        output_size: (H, W) of the output.
+
+    Shapes:
+        [*, in_channels, h, w] -> [*, out_channels, H, W]
+    """
+
+    def __init__(
+        self, in_channels: int, out_channels: int, *, channels: tuple[int, int, int], output_size: tuple[int, int]
+    ) -> None:
+        super().__init__()
+        c1, c2, c3 = channels
+        self.output_size = tuple(output_size)
+        self.up1 = ConvBnReLU(in_channels, c1)
+        self.up2 = ConvBnReLU(c1, c2)
+        self.conv = ConvBnReLU(c2, c3)
+        self.head = nn.Conv2d(c3, out_channels, 1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x, lead = flatten_batch(x, 3)
+        x = self.up1(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+        x = self.up2(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+        x = self.head(self.conv(x))
+        x = F.interpolate(x, size=self.output_size, mode="bilinear", align_corners=False)
+        return unflatten_batch(x, lead)
+
+
+class PositiveDepth(nn.Module):
+    """Depth in metres, kept strictly positive (the scale-invariant loss takes its log)."""
+
+    def __init__(self, min_depth: float = 1e-2) -> None:
+        super().__init__()
+        self.min_depth = min_depth
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return F.softplus(x) + self.min_depth
+
+
+class FutureDecoders(nn.Module):
+    """The segmentation, depth and flow decoders D_s, D_d, D_f of section 3.3.
+
+    Args:
+        in_channels: C_d, channels of the future features g.
+        num_classes: K segmentation classes.
+        channels: decoder widths, see :class:`Decoder`.
+        output_size: (H, W) of the image.
+
+    Shapes:
+        g: [*, C_d, h, w] -> (segmentation logits [*, K, H, W], depth [*, 1, H, W] > 0,
+        flow [*, 2, H, W] in pixels)
+    """
+
+    def __init__(
+        self, in_channels: int, *, num_classes: int, channels: tuple[int, int, int], output_size: tuple[int, int]
+    ) -> None:
+        super().__init__()
+        self.segmentation = Decoder(in_channels, num_classes, channels=channels, output_size=output_size)
+        self.depth = nn.Sequential(
+            Decoder(in_channels, 1, channels=channels, output_size=output_size), PositiveDepth()
+        )
+        self.flow = Decoder(in_channels, 2, channels=channels, output_size=output_size)
+
+    def forward(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.segmentation(g), self.depth(g), self.flow(g)
