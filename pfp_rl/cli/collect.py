@@ -1,0 +1,58 @@
+"""``pfp-rl collect``: expert episodes with bird's-eye labels into a replay buffer on disk.
+
+Example: ``pfp-rl collect --scenario intersection --episodes 20 --out data/intersection``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from pfp_rl.envs.scenarios import SCENARIOS
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        parts = [int(p) for p in text.lower().replace("x", ",").split(",")]
+    except ValueError:
+        parts = []
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"expected H or HxW (e.g. 64 or 64x96), got {text!r}")
+    return parts[0], parts[1]
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("collect", help="collect expert driving episodes with labels",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", required=True, help=f"one of {', '.join(SCENARIOS)}")
+    p.add_argument("--episodes", type=int, required=True, help="episodes to collect")
+    p.add_argument("--out", required=True, help="dataset folder (new, empty, or an existing dataset to append to)")
+    p.add_argument("--resolution", type=_image_size, default=(64, 64), help="H or HxW pixels (default 64)")
+    p.add_argument("--metres-per-pixel", type=float, default=None, help="view scale (default per scenario)")
+    p.add_argument("--frame-rate", type=int, default=5, help="frames per second (default 5, the paper's)")
+    p.add_argument("--duration", type=float, default=None, help="episode time limit in s (default: scenario's)")
+    p.add_argument("--workers", type=int, default=1, help="worker processes over episodes")
+    p.add_argument("--seed", type=int, default=None, help="seed of the first episode (default 0, or continue)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pfp_rl.data import collect_expert_data
+
+    start = time.perf_counter()
+    try:
+        _, manifest = collect_expert_data(
+            args.out, args.scenario, args.episodes, seed=args.seed, image_size=args.resolution,
+            metres_per_pixel=args.metres_per_pixel, frame_rate=args.frame_rate, duration=args.duration,
+            workers=args.workers, progress=not args.no_progress,
+        )
+    except (ValueError, FileNotFoundError) as err:  # bad input: a message, not a traceback
+        print(f"pfp-rl collect: error: {err}", file=sys.stderr)
+        return 2
+    print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames of {manifest['scenario']} "
+          f"at {manifest['frame_rate']} Hz, {manifest['image_size'][0]}x{manifest['image_size'][1]} px "
+          f"({time.perf_counter() - start:.1f} s)")
+    return 0

@@ -1,0 +1,234 @@
+"""Expert driving data: collection into a torchrl replay buffer on disk, and reloading it.
+
+A dataset is a folder with ``manifest.json`` (scenario, seeds, frame rate, resolution, label
+classes, counts) and ``storage/``, a torchrl ``LazyMemmapStorage``. Rows are frames in episode
+order; each row holds frame t's observation and labels, its flow to t+1, the controls applied over
+its ticks and ``("next", "done" | "terminated" | "truncated" | "reward")`` of the transition that
+leaves it (see :func:`pfp_rl.envs.highway.frames_from_transitions`); the next frame is the next row
+of the same ``"episode"``. The last frame of an episode has ``("next", "done")`` True and all flow
+invalid only if the episode's last transition had no next frame (never here: the env emits it).
+
+Episodes are written as soon as they finish (storage first, then the manifest), so an interrupted
+collection keeps every completed episode; the manifest's frame count is authoritative on reload.
+
+Examples:
+    >>> from pfp_rl.data import collect_expert_data, load_expert_data   # doctest: +SKIP
+    >>> collect_expert_data("data/demo", "intersection", episodes=2, image_size=(32, 32))  # doctest: +SKIP
+    >>> buffer, manifest = load_expert_data("data/demo")                 # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import json
+import math
+import multiprocessing as mp
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from tqdm.auto import tqdm
+
+from pfp_rl import keys
+from pfp_rl.envs.bev import CLASSES
+from pfp_rl.envs.expert import COMMANDS
+from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
+from pfp_rl.envs.scenarios import get_scenario, make_gym_env
+from pfp_rl.sampling import SequenceSampler, SequenceWindowSampler, balancing_weights
+
+MANIFEST = "manifest.json"
+STORAGE = "storage"
+FORMAT_VERSION = 1
+MAX_EPISODE_SECONDS = 60.0
+"""Cap on episode length for scenarios without a time limit (merge ends when the ego passes)."""
+
+
+def _episode_limit(scenario: str, frame_rate: int, duration: float | None) -> int:
+    if duration is None:
+        env = make_gym_env(scenario, frame_rate=frame_rate)
+        duration = env.unwrapped.config.get("duration") or MAX_EPISODE_SECONDS
+        env.close()
+    return int(math.ceil(duration * frame_rate))
+
+
+def collect_episode(scenario: str, seed: int, *, image_size: tuple[int, int] = (64, 64),
+                    metres_per_pixel: float | None = None, frame_rate: int = 5,
+                    duration: float | None = None, command: int | str | None = None) -> TensorDict:
+    """One expert episode as frames [T] (the stored layout, without ``"episode"``)."""
+    torch.set_num_threads(1)  # workers run side by side; torch threads would only contend
+    env = make_highway_env(scenario, image_size=image_size, metres_per_pixel=metres_per_pixel,
+                           frame_rate=frame_rate, seed=seed, expert=True, command=command, duration=duration)
+    limit = _episode_limit(scenario, frame_rate, duration)
+    frames = frames_from_transitions(env.rollout(limit, break_when_any_done=True))
+    # An episode cut by our cap, not by the env, still ends: mark it truncated, as torchrl does.
+    if not bool(frames.get((keys.NEXT, keys.DONE))[-1]):
+        frames.get((keys.NEXT, keys.TRUNCATED))[-1] = True
+        frames.get((keys.NEXT, keys.DONE))[-1] = True
+    env.close()
+    return frames
+
+
+def _collect_worker(job: tuple) -> TensorDict:
+    scenario, seed, kwargs = job
+    return collect_episode(scenario, seed, **kwargs)
+
+
+def _write_manifest(path: Path, manifest: dict) -> None:
+    tmp = path / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2))
+    os.replace(tmp, path / MANIFEST)  # atomic: a crash leaves the old or the new manifest
+
+
+def _check_output_path(path: Path) -> dict | None:
+    """The existing manifest if ``path`` is one of our datasets, None if it is new or empty."""
+    if not path.exists():
+        return None
+    if not path.is_dir():
+        raise ValueError(f"Output path {str(path)!r} exists and is a file; expected a dataset folder. "
+                         "Pass a new or empty folder, or an existing dataset to append to.")
+    if (path / MANIFEST).exists():
+        return json.loads((path / MANIFEST).read_text())
+    if any(path.iterdir()):
+        raise ValueError(f"Output path {str(path)!r} exists and holds something else (no {MANIFEST}); "
+                         "pass a new or empty folder, or an existing dataset to append to.")
+    return None
+
+
+def _open_storage(path: Path, capacity: int, frames: int) -> LazyMemmapStorage:
+    storage = LazyMemmapStorage(capacity, scratch_dir=path / STORAGE, existsok=True)
+    if frames:
+        storage.loads(path / STORAGE)
+        storage._len = frames  # the manifest is authoritative: drop a half-written last episode
+    return storage
+
+
+def _check_files(storage: LazyMemmapStorage, sizes: dict[str, int]) -> None:
+    """Raise if a memmap file was shorter than its tensor (a copy cut short, a full disk).
+
+    ``sizes`` are the file sizes measured *before* loading: opening a memmap silently extends a
+    short file with zeros.
+    """
+    for key, tensor in storage._storage.items(include_nested=True, leaves_only=True):
+        filename = str(Path(getattr(tensor, "filename", "") or "").resolve())
+        expected = tensor.numel() * tensor.element_size()
+        if sizes.get(filename, 0) < expected:
+            raise OSError(f"{key}: file {filename} had {sizes.get(filename, 0)} bytes, expected {expected}")
+
+
+def _grow(path: Path, storage: LazyMemmapStorage, frames: int, capacity: int) -> LazyMemmapStorage:
+    """Copy the storage into a larger one (LazyMemmapStorage has a fixed size)."""
+    tmp = path / (STORAGE + ".grow")
+    shutil.rmtree(tmp, ignore_errors=True)
+    bigger = LazyMemmapStorage(capacity, scratch_dir=tmp, existsok=True)
+    bigger.set(torch.arange(frames), storage.get(torch.arange(frames)))
+    bigger.dumps(tmp)
+    shutil.rmtree(path / STORAGE)
+    os.replace(tmp, path / STORAGE)
+    return _open_storage(path, capacity, frames)
+
+
+def collect_expert_data(
+    path: str | os.PathLike,
+    scenario: str,
+    episodes: int,
+    *,
+    seed: int | None = None,
+    image_size: tuple[int, int] = (64, 64),
+    metres_per_pixel: float | None = None,
+    frame_rate: int = 5,
+    duration: float | None = None,
+    workers: int = 1,
+    progress: bool = True,
+) -> tuple[TensorDictReplayBuffer, dict]:
+    """Collect ``episodes`` expert episodes into the dataset at ``path`` (created or appended to).
+
+    Episode k of this call uses seed ``seed + k`` (default: 0 for a new dataset, one past the
+    largest seed already collected when appending). ``workers`` processes run episodes in
+    parallel; episodes are written in seed order, so the data do not depend on ``workers``.
+    Returns the buffer and the manifest, as :func:`load_expert_data` does.
+    """
+    get_scenario(scenario)
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be a positive int, got {episodes!r}.")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive int, got {workers!r}.")
+    path = Path(path)
+    old = _check_output_path(path)
+    mpp = metres_per_pixel or get_scenario(scenario).metres_per_pixel
+    settings = {"scenario": scenario, "frame_rate": frame_rate, "image_size": list(image_size),
+                "metres_per_pixel": mpp}
+    if old is not None:
+        clash = {k: (old[k], v) for k, v in settings.items() if old[k] != v}
+        if clash:
+            raise ValueError(f"Cannot append to {str(path)!r}: settings differ (existing, requested): {clash}. "
+                             "Use the dataset's settings or a new output path.")
+    # Validates the frame rate against the scenario before any work starts.
+    limit = _episode_limit(scenario, frame_rate, duration)
+    path.mkdir(parents=True, exist_ok=True)
+    manifest = old or {
+        "format_version": FORMAT_VERSION, **settings, "classes": list(CLASSES), "commands": list(COMMANDS),
+        "episodes": 0, "frames": 0, "seeds": [], "episode_lengths": [], "capacity": 0,
+    }
+    start = seed if seed is not None else (max(manifest["seeds"]) + 1 if manifest["seeds"] else 0)
+    seeds = [start + k for k in range(episodes)]
+    repeated = sorted(set(seeds) & set(manifest["seeds"]))
+    if repeated:
+        raise ValueError(f"Seeds {repeated[:5]} are already in {str(path)!r}; pass another seed "
+                         "(or none, to continue after the largest one).")
+    need = manifest["frames"] + episodes * (limit + 1)
+    storage = _open_storage(path, max(manifest["capacity"], need), manifest["frames"])
+    if manifest["frames"] and manifest["capacity"] < need:
+        storage = _grow(path, storage, manifest["frames"], need)
+    manifest["capacity"] = max(manifest["capacity"], need)
+    kwargs = dict(image_size=tuple(image_size), metres_per_pixel=mpp, frame_rate=frame_rate, duration=duration)
+    jobs = [(scenario, s, kwargs) for s in seeds]
+    bar = tqdm(total=episodes, desc=f"collect {scenario}", unit="episode", disable=not progress)
+    pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
+    try:
+        results = pool.imap(_collect_worker, jobs) if pool else map(_collect_worker, jobs)
+        for s, frames in zip(seeds, results):
+            n, t = manifest["frames"], frames.shape[0]
+            frames.set(keys.EPISODE, torch.full((t,), manifest["episodes"], dtype=torch.int64))
+            storage.set(torch.arange(n, n + t), frames)
+            storage.dumps(path / STORAGE)
+            manifest.update(episodes=manifest["episodes"] + 1, frames=n + t)
+            manifest["seeds"].append(s)
+            manifest["episode_lengths"].append(t)
+            _write_manifest(path, manifest)
+            bar.update(1)
+    finally:
+        bar.close()
+        if pool:
+            pool.terminate()
+    return load_expert_data(path)
+
+
+def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDictReplayBuffer, dict]:
+    """Reload a dataset: (``TensorDictReplayBuffer`` on its ``LazyMemmapStorage``, manifest dict)."""
+    path = Path(path)
+    if not (path / MANIFEST).exists():
+        raise FileNotFoundError(f"No expert dataset at {str(path)!r}: {MANIFEST} is missing. "
+                                "Collect one with `pfp-rl collect --out PATH`.")
+    manifest = json.loads((path / MANIFEST).read_text())
+    frames = manifest["frames"]
+    sizes = {str(f.resolve()): f.stat().st_size for f in (path / STORAGE).rglob("*.memmap")}
+    try:
+        storage = _open_storage(path, manifest["capacity"], frames)
+        _check_files(storage, sizes)
+        last = storage.get(torch.tensor([frames - 1])) if frames else None
+    except Exception as err:  # noqa: BLE001 - any failure here means missing or damaged files
+        raise ValueError(f"The buffer at {str(path / STORAGE)!r} is missing or truncated ({err}); the manifest "
+                         f"expects {frames} frames. Re-collect it, or delete the folder.") from err
+    if last is not None and int(last.get(keys.EPISODE)) != manifest["episodes"] - 1:
+        raise ValueError(f"The buffer at {str(path)!r} does not match its manifest (last frame's episode "
+                         f"{int(last.get(keys.EPISODE))}, expected {manifest['episodes'] - 1}). Re-collect it.")
+    buffer = TensorDictReplayBuffer(storage=storage, sampler=sampler) if sampler else TensorDictReplayBuffer(storage=storage)
+    return buffer, manifest
+
+
+__all__ = [
+    "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
+    "collect_expert_data", "load_expert_data",
+]

@@ -1,0 +1,179 @@
+"""Sequence sampling from an expert buffer: S consecutive frames of one episode per row, optionally
+balanced by steering and speed (paper, section 4.1).
+
+Balancing: frames are split into equal-count bins by steering, then each steering bin into
+equal-count bins by speed; a frame's weight is the product of its two bins' widths, so the sampled
+density is flat over (steering, speed): rare sharp turns are seen as often as straight driving.
+Ties (many frames with exactly the same value, e.g. steering 0 below 1 m/s) make zero-width bins;
+such a point mass gets the width of an average bin instead of zero, so it is neither dropped nor
+over-sampled.
+
+Examples:
+    >>> from pfp_rl.data import load_expert_data                        # doctest: +SKIP
+    >>> buffer, manifest = load_expert_data("data/intersection")        # doctest: +SKIP
+    >>> batch = SequenceSampler(buffer, sequence_length=15, batch_size=8,
+    ...                         present_index=4, balanced=True, seed=0).sample()  # doctest: +SKIP
+    >>> batch.batch_size, batch["pixels"].shape                          # doctest: +SKIP
+    (torch.Size([8]), torch.Size([8, 15, 3, 64, 64]))
+"""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from pfp_rl import keys
+
+
+def _equal_count_bins(values: np.ndarray, n_bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """Bin index [N] and bin width [N] of each value, for n_bins equal-count (quantile) bins."""
+    if len(values) == 0:
+        return np.zeros(0, np.int64), np.zeros(0)
+    edges = np.quantile(values, np.linspace(0, 1, n_bins + 1))
+    idx = np.clip(np.searchsorted(edges, values, side="right") - 1, 0, n_bins - 1)
+    widths = np.diff(edges)
+    span = edges[-1] - edges[0]
+    floor = span / n_bins if span > 0 else 1.0
+    widths = np.where(widths > 0, widths, floor)  # a point mass counts as one average bin
+    # Ties put unequal counts in bins; dividing by the count keeps the density flat regardless.
+    counts = np.bincount(idx, minlength=n_bins).astype(np.float64)
+    expected = len(values) / n_bins
+    return idx, widths[idx] * expected / counts[idx]
+
+
+def balancing_weights(steering: torch.Tensor, speed: torch.Tensor, *, steering_bins: int = 10,
+                      speed_bins: int = 5) -> torch.Tensor:
+    """Paper 4.1 sample weights from steering and speed. Shapes: [N], [N] -> [N] (sum 1)."""
+    s = steering.detach().cpu().double().numpy().ravel()
+    v = speed.detach().cpu().double().numpy().ravel()
+    if s.shape != v.shape:
+        raise ValueError(f"steering and speed must have the same length, got {s.shape} and {v.shape}.")
+    bins, w_s = _equal_count_bins(s, steering_bins)
+    w = np.zeros_like(s)
+    for b in np.unique(bins):
+        sel = bins == b
+        _, w_v = _equal_count_bins(v[sel], speed_bins)
+        w[sel] = w_s[sel] * w_v
+    w = w / w.sum() if w.sum() > 0 else np.full_like(s, 1.0 / max(len(s), 1))
+    return torch.as_tensor(w, dtype=torch.float64)
+
+
+class SequenceWindowSampler(Sampler):
+    """A torchrl sampler of windows of S consecutive frames of one episode.
+
+    Frames are stored in episode order; a window starting at row i is valid when rows i and
+    i + S - 1 hold the same ``"episode"``. Done flags are never rewritten. With ``balanced=True``
+    each window is weighted by :func:`balancing_weights` of its present frame (row
+    ``i + present_index``). ``sample(storage, batch_size)`` needs ``batch_size`` a multiple of S
+    and returns the flat row indices [B * S] (row-major: B windows of S frames).
+    """
+
+    def __init__(self, sequence_length: int, *, present_index: int = 0, balanced: bool = False,
+                 steering_bins: int = 10, speed_bins: int = 5, seed: int = 0) -> None:
+        if not isinstance(sequence_length, int) or sequence_length < 1:
+            raise ValueError(f"sequence_length must be a positive int, got {sequence_length!r}.")
+        if not 0 <= present_index < sequence_length:
+            raise ValueError(
+                f"present_index must be in [0, sequence_length={sequence_length}), got {present_index!r}; "
+                "pass T - 1 (DataConfig.present_index)."
+            )
+        self.sequence_length = sequence_length
+        self.present_index = present_index
+        self.balanced = balanced
+        self.steering_bins, self.speed_bins = steering_bins, speed_bins
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self._cache: tuple[int, torch.Tensor, torch.Tensor] | None = None
+
+    def windows(self, storage) -> tuple[torch.Tensor, torch.Tensor]:
+        """Valid window starts [M] and their sampling probabilities [M] (cached per length)."""
+        n = len(storage)
+        if self._cache is not None and self._cache[0] == n:
+            return self._cache[1], self._cache[2]
+        data = storage.get(slice(0, n))  # memmap views: only the columns read below are loaded
+        episode = data.get(keys.EPISODE).reshape(-1)
+        s = self.sequence_length
+        if n < s:
+            raise ValueError(f"The buffer holds {n} frames, fewer than sequence_length={s}.")
+        starts = torch.nonzero(episode[: n - s + 1] == episode[s - 1:]).reshape(-1)
+        if starts.numel() == 0:
+            raise ValueError(
+                f"No episode in the buffer has sequence_length={s} frames; collect longer episodes "
+                "or use a shorter sequence."
+            )
+        if self.balanced:
+            present = starts + self.present_index
+            probs = balancing_weights(data.get(keys.STEERING).reshape(-1)[present],
+                                      data.get(keys.SPEED).reshape(-1)[present],
+                                      steering_bins=self.steering_bins, speed_bins=self.speed_bins)
+        else:
+            probs = torch.full((starts.numel(),), 1.0 / starts.numel(), dtype=torch.float64)
+        self._cache = (n, starts, probs)
+        return starts, probs
+
+    def sample(self, storage, batch_size: int) -> tuple[torch.Tensor, dict]:
+        s = self.sequence_length
+        if batch_size % s:
+            raise ValueError(f"batch_size {batch_size} must be a multiple of sequence_length {s}.")
+        starts, probs = self.windows(storage)
+        pick = torch.multinomial(probs, batch_size // s, replacement=True, generator=self.generator)
+        index = (starts[pick][:, None] + torch.arange(s)[None]).reshape(-1)
+        return index, {}
+
+    def _empty(self) -> None:
+        self._cache = None
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.generator.set_state(state_dict["generator"])
+
+    def dumps(self, path) -> None:  # stateless apart from the generator, nothing to write
+        return None
+
+    def loads(self, path) -> None:
+        return None
+
+
+class SequenceSampler:
+    """Batches of sequences from an expert buffer (or a dataset path).
+
+    Args:
+        buffer: a replay buffer from :func:`pfp_rl.data.load_expert_data`, or its path.
+        sequence_length: S = T + N_f frames per row.
+        batch_size: B rows per batch.
+        balanced: weight windows by the paper's steering / speed balancing.
+        present_index: index of the present frame inside a window (T - 1), used for balancing.
+        seed: seeds the sampler's own generator (batches are reproducible).
+
+    Shapes: :meth:`sample` returns a TensorDict with batch size [B] whose entries are
+    [B, S, ...] (e.g. ``"pixels"`` [B, S, 3, H, W], ``"command"`` [B, S]).
+    """
+
+    def __init__(self, buffer, *, sequence_length: int, batch_size: int, balanced: bool = True,
+                 present_index: int = 0, seed: int = 0, steering_bins: int = 10, speed_bins: int = 5) -> None:
+        if not isinstance(buffer, TensorDictReplayBuffer):
+            from pfp_rl.data import load_expert_data
+
+            buffer, _ = load_expert_data(buffer)
+        if not isinstance(batch_size, int) or batch_size < 1:
+            raise ValueError(f"batch_size must be a positive int, got {batch_size!r}.")
+        self.sequence_length, self.batch_size = sequence_length, batch_size
+        self.sampler = SequenceWindowSampler(sequence_length, present_index=present_index, balanced=balanced,
+                                             steering_bins=steering_bins, speed_bins=speed_bins, seed=seed)
+        self.buffer = TensorDictReplayBuffer(storage=buffer.storage, sampler=self.sampler,
+                                             batch_size=batch_size * sequence_length)
+
+    def sample(self) -> TensorDictBase:
+        flat = self.buffer.sample()
+        out = flat.reshape(self.batch_size, self.sequence_length)
+        out.batch_size = torch.Size([self.batch_size])
+        return out
+
+    def __iter__(self):
+        while True:
+            yield self.sample()

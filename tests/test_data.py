@@ -1,0 +1,177 @@
+"""Expert data on disk: collection, reload, appending, interruption, sequence sampling, balancing."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+import pfp_rl.data as data
+from pfp_rl import keys
+from pfp_rl.data import MANIFEST, collect_episode, collect_expert_data, load_expert_data
+from pfp_rl.sampling import SequenceSampler, balancing_weights
+
+SMALL = dict(image_size=(16, 16), duration=8, progress=False)
+
+
+@pytest.fixture(scope="module")
+def highway_dataset(tmp_path_factory):
+    """Four 8 s intersection episodes at 16x16 (routes left / straight / right by seed)."""
+    path = tmp_path_factory.mktemp("data") / "intersection"
+    collect_expert_data(path, "intersection", 4, seed=0, **SMALL)
+    return path
+
+
+def test_manifest_and_layout(highway_dataset):
+    buffer, manifest = load_expert_data(highway_dataset)
+    assert manifest["scenario"] == "intersection" and manifest["frame_rate"] == 5
+    assert manifest["image_size"] == [16, 16] and manifest["classes"][4] == "ego"
+    assert manifest["seeds"] == [0, 1, 2, 3] and manifest["frames"] == len(buffer) == sum(manifest["episode_lengths"])
+    row = buffer.storage.get(torch.tensor([0]))
+    assert row[keys.PIXELS].shape == (1, 3, 16, 16) and row[keys.PIXELS].dtype == torch.uint8
+    assert row[keys.FLOW].shape == (1, 2, 16, 16) and row[keys.DEPTH_VALID].dtype == torch.bool
+    assert row[keys.ACTION].shape == (1, 2) and row[keys.COMMAND].shape == (1,)
+    done = buffer.storage.get(slice(0, len(buffer)))[keys.NEXT, keys.DONE].reshape(-1)
+    ends = np.cumsum(manifest["episode_lengths"]) - 1
+    assert torch.equal(torch.nonzero(done).reshape(-1), torch.as_tensor(ends))
+
+
+def test_same_seed_same_episode():
+    a = collect_episode("roundabout", 3, image_size=(16, 16), duration=2)
+    b = collect_episode("roundabout", 3, image_size=(16, 16), duration=2)
+    assert (a == b).all()
+
+
+def test_two_workers_give_the_same_data_as_one(tmp_path):
+    one, _ = collect_expert_data(tmp_path / "one", "roundabout", 2, seed=5, image_size=(16, 16), duration=2, progress=False)
+    two, _ = collect_expert_data(tmp_path / "two", "roundabout", 2, seed=5, image_size=(16, 16), duration=2,
+                                 progress=False, workers=2)
+    n = len(one)
+    assert n == len(two) and (one.storage.get(slice(0, n)) == two.storage.get(slice(0, n))).all()
+
+
+def test_sequences_never_span_episodes(highway_dataset):
+    buffer, _ = load_expert_data(highway_dataset)
+    batch = SequenceSampler(buffer, sequence_length=6, batch_size=64, balanced=False, seed=0).sample()
+    assert batch.batch_size == (64,) and batch[keys.PIXELS].shape == (64, 6, 3, 16, 16)
+    episode = batch[keys.EPISODE]
+    assert (episode == episode[:, :1]).all()
+    assert (batch["index"].diff(dim=1) == 1).all(), "consecutive frames"
+    done = batch[keys.NEXT, keys.DONE][..., 0]
+    assert not done[:, :-1].any(), "no episode end inside a window"
+    stored = buffer.storage.get(batch["index"][:, -1])[keys.NEXT, keys.DONE][:, 0]
+    assert torch.equal(done[:, -1], stored), "done flags are the stored ones, never rewritten"
+
+
+def test_sampling_is_seeded(highway_dataset):
+    a = SequenceSampler(highway_dataset, sequence_length=5, batch_size=8, seed=1).sample()["index"]
+    b = SequenceSampler(highway_dataset, sequence_length=5, batch_size=8, seed=1).sample()["index"]
+    assert torch.equal(a, b)
+
+
+def test_balanced_sampling_flattens_the_steering_histogram(highway_dataset):
+    buffer, _ = load_expert_data(highway_dataset)
+    edges = None
+    spreads = {}
+    for balanced in (False, True):
+        batch = SequenceSampler(buffer, sequence_length=5, batch_size=2000, balanced=balanced,
+                                present_index=2, seed=0).sample()
+        steer = batch[keys.STEERING][:, 2, 0].numpy()
+        if edges is None:
+            edges = np.linspace(steer.min(), steer.max() + 1e-6, 9)
+        hist = np.histogram(np.clip(steer, edges[0], edges[-1]), edges)[0] / len(steer)
+        spreads[balanced] = hist.max()  # a flat histogram has no dominant bin
+    assert spreads[True] < spreads[False] - 0.1, spreads
+
+
+def test_balancing_weights_favour_rare_steering():
+    steering = torch.cat([torch.zeros(90) + torch.linspace(-0.01, 0.01, 90), torch.linspace(0.3, 0.6, 10)])
+    speed = torch.linspace(5, 10, 100)
+    w = balancing_weights(steering, speed, steering_bins=10, speed_bins=2)
+    assert w.sum().item() == pytest.approx(1.0)
+    assert w[90:].sum() > 0.4, "10% of frames turning must get a large share"
+    # A point mass (steering exactly 0) keeps a share instead of vanishing.
+    w0 = balancing_weights(torch.cat([torch.zeros(50), torch.linspace(0.1, 1, 50)]), torch.ones(100))
+    assert 0.02 < w0[:50].sum() < 0.5
+
+
+def test_appending_keeps_the_old_episodes(highway_dataset, tmp_path):
+    path = tmp_path / "copy"
+    shutil.copytree(highway_dataset, path)
+    before, m0 = load_expert_data(path)
+    old = before.storage.get(slice(0, len(before))).clone()
+    after, m1 = collect_expert_data(path, "intersection", 1, **SMALL)
+    assert m1["episodes"] == 5 and m1["seeds"][-1] == 4 and len(after) == m0["frames"] + m1["episode_lengths"][-1]
+    assert (after.storage.get(slice(0, len(old))) == old).all()
+    with pytest.raises(ValueError, match=r"Seeds \[0\] are already in"):
+        collect_expert_data(path, "intersection", 1, seed=0, **SMALL)
+    with pytest.raises(ValueError, match=r"settings differ .*image_size"):
+        collect_expert_data(path, "intersection", 1, image_size=(32, 32), duration=1, progress=False)
+
+
+def test_interrupted_collection_keeps_completed_episodes(tmp_path, monkeypatch):
+    real = data._collect_worker
+    calls = []
+
+    def flaky(job):
+        calls.append(job)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(job)
+
+    monkeypatch.setattr(data, "_collect_worker", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        collect_expert_data(tmp_path / "cut", "roundabout", 3, image_size=(16, 16), duration=1, progress=False)
+    buffer, manifest = load_expert_data(tmp_path / "cut")
+    assert manifest["episodes"] == 1 and len(buffer) == manifest["episode_lengths"][0] > 0
+
+
+def test_output_path_holding_something_else(tmp_path):
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match=r"exists and holds something else \(no manifest.json\)"):
+        collect_expert_data(tmp_path, "intersection", 1, **SMALL)
+
+
+def test_missing_and_truncated_buffers(highway_dataset, tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"No expert dataset at .*manifest.json is missing"):
+        load_expert_data(tmp_path / "nothing")
+    path = tmp_path / "broken"
+    shutil.copytree(highway_dataset, path)
+    pixels = next((path / data.STORAGE).rglob("pixels.memmap"))
+    with open(pixels, "r+b") as f:
+        f.truncate(100)
+    with pytest.raises(ValueError, match=r"missing or truncated .*Re-collect"):
+        load_expert_data(path)
+    shutil.rmtree(path / data.STORAGE)
+    with pytest.raises(ValueError, match=r"missing or truncated"):
+        load_expert_data(path)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(scenario="parking"), r"Unknown scenario 'parking'; expected one of"),
+        (dict(episodes=0), r"episodes must be a positive int, got 0"),
+        (dict(frame_rate=7), r"frame_rate=7 does not divide"),
+    ],
+)
+def test_bad_collection_arguments(tmp_path, kwargs, match):
+    args = dict(scenario="intersection", episodes=1) | kwargs
+    with pytest.raises(ValueError, match=match):
+        collect_expert_data(tmp_path / "x", args.pop("scenario"), args.pop("episodes"), **args, progress=False)
+
+
+def test_cli_collect(tmp_path):
+    out = tmp_path / "cli"
+    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main(sys.argv[1:]))", "collect", "--scenario", "roundabout", "--episodes", "1",
+           "--duration", "1", "--resolution", "16", "--out", str(out), "--no-progress"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((out / MANIFEST).read_text())["episodes"] == 1
+    from pfp_rl.cli import main
+
+    assert main(["collect", "--scenario", "moon", "--episodes", "1", "--out", str(tmp_path / "y")]) == 2
