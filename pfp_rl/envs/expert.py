@@ -75,6 +75,7 @@ class RecordedVehicle(_FrameStats, Vehicle):
     """The policy-driven ego (``ContinuousAction``), recording what it applied per frame."""
 
     command = STRAIGHT
+    refused = False  # a policy is never refused: it does what its actions say
 
     def issue(self, command: int | str) -> bool:
         self.command = command_index(command)

@@ -229,7 +229,7 @@ class DrivingSession:
             "speed": float(ego.speed), "steering": float(ego.action.get("steering", 0.0)) if ego.action else 0.0,
             "acceleration": float(ego.action.get("acceleration", 0.0)) if ego.action else 0.0,
             "command": int(getattr(ego, "command", STRAIGHT)), "manoeuvre": int(ego.manoeuvre()),
-            "command_refused": bool(getattr(ego, "refused", False)),
+            "command_refused": bool(ego.refused),
         }
 
 

@@ -1,0 +1,60 @@
+"""``pfp-rl drive``: closed-loop driving in highway-env with metrics, optionally as GIF videos.
+
+Examples:
+    pfp-rl drive --policy expert --scenario intersection --episodes 5
+    pfp-rl drive --policy imitation --checkpoint runs/cpu/checkpoints/latest.pt --scenario highway --episodes 10
+    pfp-rl drive --policy plan --planner mppi --checkpoint CKPT --scenario roundabout --episodes 3 --video videos/
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pfp_rl.drive import POLICIES
+from pfp_rl.envs.scenarios import SCENARIOS
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("drive", help="closed-loop driving with collision rate, speed, completion",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", required=True, choices=POLICIES, help="who drives")
+    p.add_argument("--checkpoint", default=None, help="trained model (needed for imitation and plan)")
+    p.add_argument("--scenario", default="highway", choices=tuple(SCENARIOS), help="highway-env scenario")
+    p.add_argument("--episodes", type=int, default=1, help="episodes (seed, seed + 1, ...)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
+    p.add_argument("--max-steps", type=int, default=None, help="cap on steps per episode (default: time limit)")
+    p.add_argument("--command", dest="high_level_command", default=None, help="fixed high-level command (straight, left, right, u_turn)")
+    p.add_argument("--planner", default="cem", choices=("cem", "mppi"), help="planner of --policy plan")
+    p.add_argument("--horizon", type=int, default=None, help="planning horizon in frames (default N_f)")
+    p.add_argument("--candidates", type=int, default=64, help="action sequences per planner iteration")
+    p.add_argument("--top-k", type=int, default=8, help="elite sequences kept per iteration")
+    p.add_argument("--optim-steps", type=int, default=3, help="planner iterations per decision")
+    p.add_argument("--resolution", type=int, default=64, help="view size without a checkpoint (expert)")
+    p.add_argument("--video", default=None, metavar="DIR", help="write GIFs of the first episodes here")
+    p.add_argument("--video-episodes", type=int, default=1, help="how many episodes to film")
+    p.add_argument("--output", default=None, metavar="FILE", help="write the table (Markdown) and FILE.json")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.drive import drive, format_table, write_results
+
+    planner_kwargs = {}
+    if args.policy == "plan":
+        planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
+                              optim_steps=args.optim_steps)
+    try:
+        results = drive(
+            args.policy, checkpoint=args.checkpoint, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
+            max_steps=args.max_steps, command=args.high_level_command, planner=args.planner,
+            image_size=(args.resolution, args.resolution), video_dir=args.video, video_episodes=args.video_episodes,
+            **planner_kwargs,
+        )
+    except (ValueError, CheckpointError) as err:  # bad input: a message, not a traceback
+        print(f"pfp-rl drive: error: {err}", file=sys.stderr)
+        return 2
+    print(format_table(results))
+    if args.output:
+        print(f"wrote {write_results(results, args.output)}")
+    return 0

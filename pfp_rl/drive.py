@@ -1,0 +1,277 @@
+"""Closed-loop driving in highway-env: the expert, the imitation policy or the planner, with metrics.
+
+Per episode (:class:`EpisodeResult`):
+
+* ``collision``: the ego crashed (highway-env's ``vehicle.crashed``) at any step;
+* ``mean_speed`` (m/s) and ``distance`` (m): the speed applied over each frame's ticks, summed / frame rate;
+* ``on_road``: fraction of steps with the ego on a lane (lane keeping);
+* ``completion``: fraction of the episode's time limit driven without a crash or leaving the road;
+  1.0 when it reaches the time limit or, at intersections, arrives at its exit (route completion);
+* ``decision_ms``: mean wall time of one policy call (0 for the expert, which acts inside the simulator).
+
+On highway scenarios a policy-driven ego gets the fixed command "straight" unless ``command`` is given.
+
+Videos (GIF) show the ego's view and, with a model, the imagined segmentation 1, N_f / 2 and N_f
+steps ahead, imagined from each step's context with the actions then actually taken.
+
+Examples:
+    >>> results = drive("expert", scenario="highway", episodes=1, max_steps=5)  # doctest: +SKIP
+    >>> print(format_table(results))  # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
+from torchrl.envs.utils import step_mdp
+
+from pfp_rl import keys
+from pfp_rl.checkpoint import load_model
+from pfp_rl.envs.highway import make_highway_env
+from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
+from pfp_rl.model import PFPModel
+from pfp_rl.policies import ImitationPolicy, PlanningPolicy, with_init_tracker
+
+POLICIES: tuple[str, ...] = ("expert", "imitation", "plan")
+PolicyName = Literal["expert", "imitation", "plan"]
+# Label colours of the imagined segmentation (pfp_rl.envs.bev.CLASSES order).
+_PALETTE = np.array([[60, 110, 50], [90, 90, 90], [240, 240, 240], [220, 40, 40], [40, 90, 230], [150, 95, 40]],
+                    dtype=np.uint8)
+
+
+@dataclass
+class EpisodeResult:
+    """Metrics of one closed-loop episode (see the module docstring)."""
+
+    policy: str
+    scenario: str
+    episode: int
+    steps: int
+    collision: bool
+    mean_speed: float
+    distance: float
+    on_road: float
+    completion: float
+    decision_ms: float
+    reward: float
+
+
+class _ExpertAction(TensorDictModuleBase):
+    """Placeholder action for the expert env, whose ego ignores it and drives itself."""
+
+    in_keys: list = []
+    out_keys = [keys.ACTION]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(keys.ACTION, torch.zeros(*tensordict.batch_size, 2))
+
+
+def make_policy(name: PolicyName, model: PFPModel | None, env, *, planner: str = "cem",
+                reward: SceneReward | None = None, **planner_kwargs) -> TensorDictModuleBase:
+    """The policy ``name`` for ``env`` (a highway env made with ``expert=(name == "expert")``)."""
+    if name not in POLICIES:
+        raise ValueError(f"Unknown policy {name!r}; expected one of {POLICIES}.")
+    if name == "expert":
+        return _ExpertAction()
+    if model is None:
+        raise ValueError(f"The {name!r} policy needs a trained model: pass --checkpoint CKPT.")
+    if name == "imitation":
+        return ImitationPolicy.for_env(model, env)
+    return PlanningPolicy(model, planner=planner, reward=reward, **planner_kwargs)  # type: ignore[arg-type]
+
+
+def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PFPModel | None = None,
+          scenario: str = "highway", episodes: int = 1, seed: int = 0, max_steps: int | None = None,
+          command: str | None = None, planner: str = "cem", image_size: tuple[int, int] = (64, 64),
+          video_dir: str | Path | None = None, video_episodes: int = 1, **planner_kwargs) -> list[EpisodeResult]:
+    """Run ``episodes`` closed-loop episodes of ``policy`` and return their metrics.
+
+    Args:
+        policy: "expert" (highway-env IDM/MOBIL expert), "imitation" (:class:`ImitationPolicy`) or
+            "plan" (:class:`PlanningPolicy` with ``planner`` "cem" or "mppi" and ``planner_kwargs``).
+        checkpoint / model: the trained model (a checkpoint path or the model itself); optional for
+            the expert, where it only draws the imagined futures of the video.
+        scenario, seed, command: the highway env's (``make_highway_env``); episode k uses seed + k.
+        max_steps: cap on steps per episode (default: the scenario's time limit).
+        image_size: view size when there is no model (else the model's).
+        video_dir: write ``{policy}_{scenario}_ep{k}.gif`` for the first ``video_episodes`` episodes.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}.")
+    if model is None and checkpoint is not None:
+        model = load_model(checkpoint)
+    if model is not None:
+        image_size = tuple(model.config.data.image_size)
+    if command is None and policy != "expert" and scenario in ("highway", "merge", "racetrack"):
+        command = "straight"  # a policy-driven ego keeps its lane unless told otherwise
+    env = with_init_tracker(make_highway_env(scenario, image_size=image_size, seed=seed, expert=policy == "expert",
+                                             command=command))
+    session = env.base_env.session
+    reward = SceneReward.from_bev_spec(session.spec) if model is not None else None
+    actor = make_policy(policy, model, env, planner=planner, reward=reward, **planner_kwargs)
+    limit = int(round(session.env.unwrapped.config["duration"] * session.frame_rate))
+    steps_cap = min(limit, max_steps) if max_steps else limit
+    results = []
+    for k in range(episodes):
+        record = video_dir is not None and k < video_episodes
+        result, frames = _episode(env, actor, policy=policy, episode=k, steps_cap=steps_cap, limit=limit,
+                                  record=record)
+        results.append(result)
+        if record:
+            _write_video(Path(video_dir) / f"{policy}_{scenario}_ep{k}.gif", frames, model=model,
+                         reward=reward, frame_rate=session.frame_rate)
+    env.close()
+    return results
+
+
+def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: int, record: bool):
+    session = env.base_env.session
+    td = env.reset()
+    if hasattr(actor, "reset"):
+        actor.reset()
+    speeds, on_road, times, pixels, actions = [], [], [], [], []
+    total_reward, collision, done, arrived = 0.0, False, False, False
+    steps = 0
+    while steps < steps_cap and not done:
+        if record:
+            pixels.append(td[keys.PIXELS].clone())
+        start = time.perf_counter()
+        td = actor(td)
+        times.append(time.perf_counter() - start)
+        td = env.step(td)
+        steps += 1
+        ego = session.ego
+        speeds.append(float(td[keys.SPEED]))  # filled in by the step: the speed applied over the frame
+        actions.append(td[keys.ACTION].clone())
+        on_road.append(bool(ego.on_road))
+        collision |= bool(ego.crashed)
+        total_reward += float(td[keys.NEXT, keys.REWARD])
+        done = bool(td[keys.NEXT, keys.DONE])
+        unwrapped = session.env.unwrapped
+        arrived = bool(getattr(unwrapped, "has_arrived", lambda v: False)(ego))
+        td = step_mdp(td)
+    ok = not collision and all(on_road)
+    reached = steps >= limit or arrived or (done and not collision and on_road[-1])
+    driven = next((i for i, r in enumerate(on_road) if not r), steps)
+    completion = 1.0 if ok and reached else min(driven, steps) / max(limit, 1)
+    result = EpisodeResult(
+        policy=policy, scenario=session.name, episode=episode, steps=steps, collision=collision,
+        mean_speed=float(np.mean(speeds)) if speeds else 0.0,
+        distance=float(np.sum(speeds) / session.frame_rate), on_road=float(np.mean(on_road)) if on_road else 1.0,
+        completion=float(completion), decision_ms=1000 * float(np.mean(times)) if times else 0.0,
+        reward=total_reward,
+    )
+    frames = (torch.stack(pixels), torch.stack(actions)) if record and pixels else None
+    return result, frames
+
+
+@torch.no_grad()
+def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, *, steps: int | None = None,
+                  reward: SceneReward | None = None, chunk: int = 32) -> torch.Tensor:
+    """Imagined segmentation from every step of an episode, with the actions then taken.
+
+    Step s's context is frames s-T+1..s (the first frame repeated before the start); its future
+    uses actions s, s+1, ... (the last one repeated past the end). The latent is the present mean.
+
+    Shapes:
+        pixels [S, 3, H, W] uint8, actions [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
+    """
+    model = model.eval()
+    data = model.config.data
+    steps = steps or data.future_frames
+    n = pixels.shape[0]
+    world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation",))
+    frame_idx = (torch.arange(n)[:, None] + torch.arange(-data.past_frames + 1, 1)[None]).clamp_min(0)
+    action_idx = (torch.arange(n)[:, None] + torch.arange(steps)[None]).clamp_max(n - 1)
+    out = []
+    for lo in range(0, n, chunk):
+        sl = slice(lo, min(lo + chunk, n))
+        context = TensorDict({keys.PIXELS: pixels[frame_idx[sl]]}, batch_size=[sl.stop - sl.start])
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            state = world.reset(context)
+        planned = actions[action_idx[sl]].to(torch.float32)
+        rollout = world.rollout(steps, policy=_Replay(planned), tensordict=state, auto_reset=False,
+                                break_when_any_done=False)
+        out.append(rollout[keys.NEXT, keys.PRED_SEGMENTATION].argmax(-3))
+    return torch.cat(out)
+
+
+class _Replay:
+    """Sets the precomputed action of each step: actions [*, steps, 2]."""
+
+    def __init__(self, actions: torch.Tensor) -> None:
+        self.actions, self.i = actions, 0
+
+    def __call__(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(keys.ACTION, self.actions[..., self.i, :])
+        self.i += 1
+        return tensordict
+
+
+def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneReward | None, frame_rate: int) -> None:
+    import imageio.v2 as imageio
+
+    if frames is None:
+        return
+    pixels, actions = frames
+    panels = [pixels.permute(0, 2, 3, 1).numpy()]
+    if model is not None:
+        seg = imagine_along(model, pixels, actions, reward=reward)
+        n_f = seg.shape[1]
+        for i in sorted({0, n_f // 2 - 1, n_f - 1}):
+            panels.append(_PALETTE[seg[:, max(i, 0)].numpy()])
+    gap = np.full((*panels[0].shape[:2], 2, 3), 255, dtype=np.uint8)
+    video = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=2)
+    video = video.repeat(4, axis=1).repeat(4, axis=2)  # nearest upsampling, small views are tiny
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, list(video), duration=1000 / frame_rate, loop=0)
+
+
+def summarize(results: list[EpisodeResult]) -> dict[str, float]:
+    """Means over episodes; ``collision_rate`` is the fraction of episodes with a crash."""
+    if not results:
+        return {}
+    return {
+        "episodes": len(results),
+        "collision_rate": float(np.mean([r.collision for r in results])),
+        "mean_speed": float(np.mean([r.mean_speed for r in results])),
+        "distance": float(np.mean([r.distance for r in results])),
+        "on_road": float(np.mean([r.on_road for r in results])),
+        "completion": float(np.mean([r.completion for r in results])),
+        "decision_ms": float(np.mean([r.decision_ms for r in results])),
+    }
+
+
+def format_table(results: list[EpisodeResult]) -> str:
+    """A Markdown table, one row per episode and a mean row."""
+    head = "| policy | scenario | episode | steps | collision | speed m/s | distance m | on road | completion | ms/decision |"
+    rows = [head, "|" + "---|" * 10]
+    for r in results:
+        rows.append(f"| {r.policy} | {r.scenario} | {r.episode} | {r.steps} | {int(r.collision)} | {r.mean_speed:.2f} | "
+                    f"{r.distance:.1f} | {r.on_road:.2f} | {r.completion:.2f} | {r.decision_ms:.1f} |")
+    s = summarize(results)
+    if s:
+        rows.append(f"| **mean** | | {s['episodes']} ep | | {s['collision_rate']:.2f} | {s['mean_speed']:.2f} | "
+                    f"{s['distance']:.1f} | {s['on_road']:.2f} | {s['completion']:.2f} | {s['decision_ms']:.1f} |")
+    return "\n".join(rows)
+
+
+def write_results(results: list[EpisodeResult], path: str | Path) -> Path:
+    """The Markdown table at ``path`` and the per-episode metrics and summary as JSON beside it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(format_table(results) + "\n")
+    payload = {"episodes": [asdict(r) for r in results], "summary": summarize(results)}
+    path.with_suffix(".json").write_text(json.dumps(payload, indent=2))
+    return path
+
+
+__all__ = ["POLICIES", "EpisodeResult", "drive", "format_table", "imagine_along", "make_policy", "summarize",
+           "write_results"]

@@ -1,0 +1,331 @@
+"""The future predictor as a TorchRL world model: imagined rollouts and planning (CEM, MPPI).
+
+:class:`PFPWorldModelEnv` subclasses ``torchrl.envs.ModelBasedEnvBase`` (not ``WorldModelEnv``,
+whose action-spec expansion is broken in torchrl 0.14.1). Its batch size is ``[]`` and it accepts
+any leading batch dims, as torchrl's planners need (they add a candidate dim and never reset).
+
+* **reset** takes a *context*: ``"pixels"`` [*, T', 3, H, W] with T' >= T past frames (the last T
+  are used; a ``"command"`` may be there too and is ignored, the future predictor does not read
+  it). It encodes z_t with the model's perception and dynamics and draws the latent from the
+  present distribution, one per batch element: a batch of K copies of one context gives K futures.
+  Under ``set_interaction_type(DETERMINISTIC)`` the latent is the present mean; a ``"latent"``
+  [*, L] in the context is used as given (same latent, same rollout). The latent stays fixed.
+* **step** reads ``"action"`` [*, 2] (acceleration, steering, in [-1, 1]) and advances the future
+  predictor one step; the observation carries the recurrent state ``"hidden"`` [*, D, C_d, h, w],
+  the ``"latent"`` and the decoded predictions ``("prediction", "segmentation" | "depth" | "flow")``
+  [*, K, H, W] / [*, 1, H, W] / [*, 2, H, W] (logits, metres, pixels). At reset nothing has been
+  imagined yet: the predictions are zeros.
+* **reward and done** come from the predicted scene, see :class:`SceneReward`.
+
+Examples:
+    >>> import torch
+    >>> from pfp_rl.config import PFPConfig
+    >>> from pfp_rl.model import build_model
+    >>> cfg = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
+    >>> env = PFPWorldModelEnv(build_model(cfg).eval())
+    >>> context = {"pixels": torch.zeros(8, 3, 3, 32, 32, dtype=torch.uint8)}  # K = 8 futures
+    >>> td = env.rollout(4, tensordict=env.reset(context))
+    >>> td["next", "prediction", "segmentation"].shape
+    torch.Size([8, 4, 6, 32, 32])
+"""
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+from torchrl.data import Binary, Bounded, Composite, Unbounded
+from torchrl.envs import ModelBasedEnvBase
+
+from pfp_rl import keys
+from pfp_rl.envs.bev import CLASSES, EGO, OBSTACLE, OFF_ROAD, VEHICLE, BEVSpec
+from pfp_rl.model import LatentSampler, PFPModel
+
+PREDICTIONS: tuple[str, ...] = ("segmentation", "depth", "flow")
+# What SceneReward measured at each step, kept in the observation (drive metrics, pictures).
+IMAGINED = "imagined"
+COLLISION_RISK = (IMAGINED, "collision_risk")
+OFF_ROAD_MASS = (IMAGINED, "off_road")
+PROGRESS = (IMAGINED, "progress")
+# highway-env's Vehicle.LENGTH / WIDTH, metres.
+EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
+
+
+def ego_ring_mask(spec: BEVSpec, *, length: float = EGO_LENGTH, width: float = EGO_WIDTH,
+                  margin: tuple[float, float] = (1.5, 0.5)) -> torch.Tensor:
+    """Pixels of a ring around the ego's rectangle in the ego-centred view. Shape: [H, W] bool.
+
+    The rasteriser paints the ego on top of everything, so the ego's own pixels are always "ego":
+    a vehicle touching it shows up in the ring just outside (``margin`` = (longitudinal, lateral)
+    metres). That ring is where :class:`SceneReward` measures collision risk and off-road mass.
+    """
+    forward, right = (torch.as_tensor(x, dtype=torch.float32) for x in spec.ego_grid())
+    inside = (forward.abs() <= length / 2) & (right.abs() <= width / 2)
+    zone = (forward.abs() <= length / 2 + margin[0]) & (right.abs() <= width / 2 + margin[1])
+    ring = (zone & ~inside).reshape(spec.image_size)
+    if not ring.any():
+        raise ValueError(
+            f"The ego ring is empty at {spec.metres_per_pixel} m/px and margin {margin}; use a larger "
+            "margin or a finer view (smaller metres_per_pixel)."
+        )
+    return ring
+
+
+class SceneReward(nn.Module):
+    """Reward and termination from one predicted frame.
+
+    With p the per-pixel class probabilities (softmax of the segmentation logits) and R the ring
+    around the ego (:func:`ego_ring_mask`):
+
+    * ``collision_risk`` = mean over R of p(vehicle) + p(obstacle), in [0, 1];
+    * ``off_road`` = mean over R of p(off_road), in [0, 1];
+    * ``progress`` = metres the ego advances in one frame, read off the predicted flow: static world
+      points (road, markings, off-road) move down the ego view (+row) by the ego's displacement, so
+      progress = metres_per_pixel * sum_px p_static * flow_row / sum_px p_static (0 without flow);
+    * ``reward = progress_weight * progress - collision_weight * collision_risk
+      - off_road_weight * off_road``;
+    * ``terminated`` (a predicted collision) when collision_risk > collision_threshold.
+
+    Args:
+        ring: [H, W] bool pixels where risk is measured (:func:`ego_ring_mask`).
+        metres_per_pixel: view scale, turning flow (pixels) into metres.
+
+    Shapes:
+        segmentation logits [*, K, H, W], flow [*, 2, H, W] or None -> reward, terminated (bool),
+        collision_risk, off_road, progress: each [*, 1]
+    """
+
+    def __init__(self, ring: torch.Tensor, *, metres_per_pixel: float = 1.0, progress_weight: float = 0.1,
+                 collision_weight: float = 10.0, off_road_weight: float = 2.0,
+                 collision_threshold: float = 0.5) -> None:
+        super().__init__()
+        if ring.dtype != torch.bool or ring.ndim != 2 or not ring.any():
+            raise ValueError(f"ring must be a non-empty [H, W] bool mask, got {ring.dtype} of shape {tuple(ring.shape)}.")
+        self.register_buffer("ring_index", ring.flatten().nonzero().squeeze(-1), persistent=False)
+        self.image_size = tuple(ring.shape)
+        self.metres_per_pixel = metres_per_pixel
+        self.progress_weight, self.collision_weight = progress_weight, collision_weight
+        self.off_road_weight, self.collision_threshold = off_road_weight, collision_threshold
+
+    @classmethod
+    def from_bev_spec(cls, spec: BEVSpec, **kwargs) -> SceneReward:
+        """The reward of a view rendered with ``spec`` (its ego pixel and scale)."""
+        margin = kwargs.pop("margin", (1.5, 0.5))
+        return cls(ego_ring_mask(spec, margin=margin), metres_per_pixel=spec.metres_per_pixel, **kwargs)
+
+    def forward(self, segmentation: torch.Tensor, flow: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
+        if tuple(segmentation.shape[-2:]) != self.image_size or segmentation.shape[-3] != len(CLASSES):
+            raise ValueError(
+                f"SceneReward expects segmentation logits [*, {len(CLASSES)}, {self.image_size[0]}, "
+                f"{self.image_size[1]}], got {tuple(segmentation.shape)}; build it for the model's image size."
+            )
+        ring = segmentation.flatten(-2).index_select(-1, self.ring_index).softmax(dim=-2)  # [*, K, n]
+        collision = (ring[..., VEHICLE, :] + ring[..., OBSTACLE, :]).mean(-1, keepdim=True)
+        off_road = ring[..., OFF_ROAD, :].mean(-1, keepdim=True)
+        if flow is None:
+            progress = torch.zeros_like(collision)
+        else:
+            probs = segmentation.softmax(dim=-3)
+            static = 1.0 - probs[..., VEHICLE, :, :] - probs[..., EGO, :, :] - probs[..., OBSTACLE, :, :]
+            moved = (static * flow[..., 1, :, :]).sum((-1, -2)) / static.sum((-1, -2)).clamp_min(1e-6)
+            progress = self.metres_per_pixel * moved.unsqueeze(-1)
+        reward = (self.progress_weight * progress - self.collision_weight * collision
+                  - self.off_road_weight * off_road)
+        return reward, collision > self.collision_threshold, collision, off_road, progress
+
+
+class ImaginationStep(nn.Module):
+    """One imagined step with the model's own future predictor and decoders.
+
+    Shapes:
+        hidden [*, D, C_d, h, w], latent [*, L], action [*, A] (ignored unless action-conditioned)
+        -> hidden [*, D, C_d, h, w] and the decoded ``outputs`` of :data:`PREDICTIONS`, each
+        [*, C, H, W]
+    """
+
+    def __init__(self, predictor: nn.Module, decoders: nn.Module, *, outputs: Sequence[str] = PREDICTIONS) -> None:
+        super().__init__()
+        self.predictor, self.decoders = predictor, decoders
+        self.outputs = tuple(outputs)
+
+    def forward(self, hidden: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None):
+        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
+        return (hidden, *(getattr(self.decoders, name)(g) for name in self.outputs))
+
+
+def _as_context(context: TensorDictBase | Mapping | None) -> TensorDictBase | None:
+    if context is None or isinstance(context, TensorDictBase):
+        return context
+    if not isinstance(context, Mapping) or keys.PIXELS not in context:
+        raise ValueError(
+            f"A world-model context must be a TensorDict or dict holding 'pixels' [*, T, 3, H, W]; got "
+            f"{type(context).__name__}{' with keys ' + str(sorted(map(str, context))) if isinstance(context, Mapping) else ''}."
+        )
+    pixels = torch.as_tensor(context[keys.PIXELS])
+    return TensorDict(dict(context), batch_size=pixels.shape[: max(pixels.ndim - 4, 0)])
+
+
+class PFPWorldModelEnv(ModelBasedEnvBase):
+    """Imagined futures of a :class:`~pfp_rl.model.PFPModel` as a torchrl env (see the module docstring).
+
+    Args:
+        model: the trained model (call ``.eval()``: BatchNorm in train mode would couple the rollouts
+            of a batch). Its parts are used, not copied.
+        context: a default context for :meth:`reset` calls without one (``check_env_specs``, planners'
+            callers); also settable with :meth:`set_context`.
+        reward: the :class:`SceneReward`; default ``SceneReward.from_bev_spec(BEVSpec(image_size))``
+            (1 m/px). Pass the one of the view you drive in: ``SceneReward.from_bev_spec(env.session.spec)``.
+        outputs: which predictions to decode (a subset of :data:`PREDICTIONS`); planners need only
+            "segmentation" and "flow" for the default reward, and decoding is most of a step's cost.
+        device: defaults to the model's.
+    """
+
+    def __init__(self, model: PFPModel, *, context: TensorDictBase | Mapping | None = None,
+                 reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
+                 device: torch.device | str | None = None) -> None:
+        if not isinstance(model, PFPModel):
+            raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.model.build_model, got {type(model).__name__}.")
+        unknown = [o for o in outputs if o not in PREDICTIONS]
+        if unknown or not outputs:
+            raise ValueError(f"outputs must be a non-empty subset of {PREDICTIONS}, got {tuple(outputs)}.")
+        if "segmentation" not in outputs:
+            raise ValueError(f"outputs must include 'segmentation' (the reward reads it), got {tuple(outputs)}.")
+        cfg = model.config
+        outputs = tuple(o for o in PREDICTIONS if o in outputs)
+        if device is None:
+            device = next(model.parameters()).device
+        parts = model.parts
+        reward = reward if reward is not None else SceneReward.from_bev_spec(BEVSpec(tuple(cfg.data.image_size)))
+        pred_keys = [(keys.PREDICTION, o) for o in outputs]
+        step_in = [keys.HIDDEN, keys.LATENT] + ([keys.ACTION] if cfg.future.action_conditioning else [])
+        world_model = TensorDictSequential(
+            TensorDictModule(ImaginationStep(parts["predictor"], parts["decoders"], outputs=outputs),
+                             in_keys=step_in, out_keys=[keys.HIDDEN, *pred_keys]),
+            TensorDictModule(reward, in_keys=[keys.PRED_SEGMENTATION] + ([keys.PRED_FLOW] if "flow" in outputs else []),
+                             out_keys=[keys.REWARD, keys.TERMINATED, COLLISION_RISK, OFF_ROAD_MASS, PROGRESS]),
+            _DoneFromTerminated(),
+        )
+        super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        self.config, self.outputs = cfg, outputs
+        self.reward_module = reward
+        self._encoder = self._build_encoder(model)
+        self._predictor = parts["predictor"]
+        self.set_context(context)
+        self._make_specs()
+
+    @staticmethod
+    def _build_encoder(model: PFPModel) -> TensorDictSequential:
+        parts, cfg = model.parts, model.config
+        stages: list[TensorDictModuleBase] = [
+            TensorDictModule(parts["perception"], in_keys=[keys.PIXELS], out_keys=[keys.FEATURES]),
+            TensorDictModule(parts["dynamics"], in_keys=[keys.FEATURES], out_keys=[keys.DYNAMICS]),
+        ]
+        source = "present" if cfg.distribution.probabilistic else "none"
+        if source == "present":
+            stages.append(TensorDictModule(parts["present"], in_keys=[keys.DYNAMICS],
+                                           out_keys=[keys.PRESENT_LOC, keys.PRESENT_SCALE]))
+        stages.append(LatentSampler(source, latent_dim=cfg.distribution.latent_dim))
+        return TensorDictSequential(*stages)
+
+    def _make_specs(self) -> None:
+        cfg = self.config
+        h, w = cfg.data.image_size
+        fh, fw = cfg.feature_size
+        channels = {"segmentation": cfg.data.num_classes, "depth": 1, "flow": 2}
+        self.observation_spec = Composite(
+            {
+                keys.HIDDEN: Unbounded((cfg.future.layers, cfg.dynamics.out_channels, fh, fw)),
+                keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
+                keys.PREDICTION: Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs}),
+                IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (COLLISION_RISK, OFF_ROAD_MASS, PROGRESS)}),
+            },
+            device=self.device,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, (cfg.future.action_dim,), device=self.device)
+        self.reward_spec = Unbounded((1,), device=self.device)
+        self.done_spec = Composite(
+            {keys.DONE: Binary(1, (1,), dtype=torch.bool), keys.TERMINATED: Binary(1, (1,), dtype=torch.bool)},
+            device=self.device,
+        )
+
+    @property
+    def action_conditioned(self) -> bool:
+        return bool(self.config.future.action_conditioning)
+
+    def set_context(self, context: TensorDictBase | Mapping | None) -> None:
+        """The context used by :meth:`reset` calls that pass none (checked now)."""
+        context = _as_context(context)
+        if context is not None:
+            self._check_context(context)
+        self._context = context
+
+    def _check_context(self, context: TensorDictBase) -> torch.Tensor:
+        data = self.config.data
+        h, w = data.image_size
+        t = data.past_frames
+        if keys.PIXELS not in context.keys():
+            raise ValueError(
+                f"The world-model context needs 'pixels' [*, T>={t}, 3, {h}, {w}] (uint8 or float in [0, 1]); "
+                f"it holds {sorted(map(str, context.keys(True, True)))}. Pass the last {t} frames of the real env."
+            )
+        pixels = context.get(keys.PIXELS)
+        batch = tuple(context.batch_size)
+        if pixels.ndim != len(batch) + 4 or tuple(pixels.shape[-3:]) != (3, h, w) or pixels.shape[-4] < t:
+            raise ValueError(
+                f"The world-model context's 'pixels' must be [*batch, T, 3, {h}, {w}] with batch "
+                f"{batch} and T >= past_frames = {t}; got {tuple(pixels.shape)}. Stack the last {t} frames "
+                f"in dim -4 (e.g. torch.stack(frames, -4)) at the model's image size {h}x{w}."
+            )
+        return pixels
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
+        given = tensordict is not None and not tensordict.is_empty()
+        if given and keys.PIXELS in tensordict.keys():
+            context = tensordict
+        else:  # torchrl resets with an empty (or done-only) tensordict: use the default context
+            context = self._context if self._context is not None else (tensordict if given else None)
+        if context is None:
+            raise ValueError(
+                "PFPWorldModelEnv.reset needs a context: env.reset(TensorDict(pixels=[*, T, 3, H, W], "
+                "batch_size=[*])) or a default one via PFPWorldModelEnv(model, context=...) / set_context()."
+            )
+        context = _as_context(context)
+        pixels = self._check_context(context)[..., -self.config.data.past_frames:, :, :, :]
+        lead = pixels.shape[:-4]
+        td = TensorDict({keys.PIXELS: pixels.to(self.device)}, batch_size=lead, device=self.device)
+        if keys.LATENT in context.keys():
+            td.set(keys.LATENT, context.get(keys.LATENT).to(self.device))
+        td = self._encoder(td)
+        z_t = td.get(keys.DYNAMICS)[..., self.config.data.present_index, :, :, :]
+        out = TensorDict(
+            {keys.HIDDEN: self._predictor.initial_state(z_t), keys.LATENT: td.get(keys.LATENT)},
+            batch_size=lead, device=self.device,
+        )
+        zeros = self.observation_spec.zero(lead)
+        out.update(zeros.exclude(keys.HIDDEN, keys.LATENT))
+        out.update(self.full_done_spec.zero(lead))
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            torch.manual_seed(seed)
+
+    def reset(self, tensordict: TensorDictBase | Mapping | None = None, **kwargs) -> TensorDictBase:
+        """Reset from ``tensordict`` (a context, see the module docstring) or the default context."""
+        return super().reset(_as_context(tensordict), **kwargs)
+
+
+class _DoneFromTerminated(TensorDictModuleBase):
+    """``done`` = ``terminated``: imagined episodes end only by a predicted collision."""
+
+    in_keys = [keys.TERMINATED]
+    out_keys = [keys.DONE]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict.set(keys.DONE, tensordict.get(keys.TERMINATED).clone())
+
+
+__all__ = ["COLLISION_RISK", "OFF_ROAD_MASS", "PREDICTIONS", "PROGRESS", "ImaginationStep",
+           "PFPWorldModelEnv", "SceneReward", "ego_ring_mask"]

@@ -1,0 +1,78 @@
+"""Closed-loop driving: metrics, tables, videos, the imagination along an episode, and the CLI."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from pfp_rl import keys
+from pfp_rl.checkpoint import save_checkpoint
+from pfp_rl.config import PFPConfig
+from pfp_rl.drive import drive, format_table, imagine_along, summarize, write_results
+from pfp_rl.model import build_model
+
+CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(0)
+    return save_checkpoint(tmp_path_factory.mktemp("ckpt") / "model.pt", model=build_model(CFG), rng=False)
+
+
+def test_expert_drives_and_reports_metrics(tmp_path):
+    results = drive("expert", scenario="highway", episodes=2, max_steps=3, image_size=(32, 32))
+    assert [r.episode for r in results] == [0, 1] and all(r.steps == 3 for r in results)
+    r = results[0]
+    assert r.mean_speed > 0 and r.distance == pytest.approx(r.mean_speed * 3 / 5)
+    assert 0 <= r.completion <= 1 and 0 <= r.on_road <= 1 and not r.collision
+    summary = summarize(results)
+    assert summary["episodes"] == 2 and summary["collision_rate"] == 0.0
+    table = format_table(results)
+    assert table.count("\n") == 4 and "| **mean** |" in table and "completion" in table
+    path = write_results(results, tmp_path / "drive.md")
+    assert json.loads(path.with_suffix(".json").read_text())["summary"]["episodes"] == 2
+
+
+def test_imitation_with_a_checkpoint_writes_a_video(checkpoint, tmp_path):
+    results = drive("imitation", checkpoint=checkpoint, scenario="highway", episodes=1, max_steps=3,
+                    video_dir=tmp_path)
+    assert results[0].steps == 3 and results[0].decision_ms > 0
+    assert (tmp_path / "imitation_highway_ep0.gif").stat().st_size > 0
+
+
+def test_policies_that_need_a_model_say_so():
+    with pytest.raises(ValueError, match="--checkpoint"):
+        drive("imitation", episodes=1, max_steps=1)
+    with pytest.raises(ValueError, match="Unknown policy"):
+        drive("random", episodes=1, max_steps=1)
+
+
+def test_imagine_along_an_episode():
+    model = build_model(CFG).eval()
+    h, w = CFG.data.image_size
+    seg = imagine_along(model, torch.zeros(5, 3, h, w, dtype=torch.uint8), torch.zeros(5, 2), chunk=2)
+    assert seg.shape == (5, CFG.data.future_frames, h, w) and seg.dtype == torch.int64
+
+
+@pytest.mark.slow
+def test_cli_drive_plan(checkpoint, tmp_path):
+    out = tmp_path / "drive.md"
+    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
+           "--policy", "plan", "--planner", "mppi", "--checkpoint", str(checkpoint), "--episodes", "1",
+           "--max-steps", "2", "--candidates", "6", "--top-k", "2", "--optim-steps", "1", "--output", str(out)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert "| plan | highway |" in proc.stdout and out.exists() and out.with_suffix(".json").exists()
+
+
+@pytest.mark.slow
+def test_cli_drive_error_is_a_message():
+    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
+           "--policy", "plan", "--episodes", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2 and "--checkpoint" in proc.stderr and "Traceback" not in proc.stderr

@@ -1,0 +1,211 @@
+"""PFPWorldModelEnv: the torchrl env contract, batch dims, latents, action conditioning, planners, rewards."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import InteractionType, set_interaction_type
+from torchrl.data import LazyTensorStorage, ReplayBuffer
+from torchrl.envs.utils import check_env_specs
+from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
+from torchrl.objectives.value import TDLambdaEstimator
+
+from pfp_rl import keys
+from pfp_rl.config import PFPConfig
+from pfp_rl.envs.bev import EGO, OFF_ROAD, ROAD, VEHICLE, BEVSpec
+from pfp_rl.envs.world_model import COLLISION_RISK, PFPWorldModelEnv, SceneReward, ego_ring_mask
+from pfp_rl.model import build_model
+
+CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
+T, (H, W) = CFG.data.past_frames, CFG.data.image_size
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return build_model(CFG).eval()
+
+
+def _context(*batch: int, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    pixels = torch.randint(0, 256, (*batch, T, 3, H, W), generator=g, dtype=torch.uint8)
+    return TensorDict({keys.PIXELS: pixels, keys.COMMAND: torch.zeros(batch, dtype=torch.long)}, batch_size=batch)
+
+
+def _constant(action: torch.Tensor):
+    return lambda td: td.set(keys.ACTION, action.expand(*td.batch_size, 2))
+
+
+def _rollout(env, state, steps, action):
+    return env.rollout(steps, policy=_constant(action), tensordict=state, auto_reset=False, break_when_any_done=False)
+
+
+def test_check_env_specs(model):
+    check_env_specs(PFPWorldModelEnv(model, context=_context()))
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+def test_rollout_shapes_over_batch_dims(model, batch):
+    env = PFPWorldModelEnv(model)
+    steps = 3
+    out = _rollout(env, env.reset(_context(*batch)), steps, torch.zeros(2))
+    assert out.batch_size == (*batch, steps)
+    assert out["next", keys.PRED_SEGMENTATION].shape == (*batch, steps, CFG.data.num_classes, H, W)
+    assert out["next", keys.PRED_DEPTH].shape == (*batch, steps, 1, H, W)
+    assert out["next", keys.PRED_FLOW].shape == (*batch, steps, 2, H, W)
+    hidden = (CFG.future.layers, CFG.dynamics.out_channels, *CFG.feature_size)
+    assert out["next", keys.HIDDEN].shape == (*batch, steps, *hidden)
+    assert out["next", keys.REWARD].shape == (*batch, steps, 1)
+    assert out["next", keys.DONE].dtype == torch.bool
+    # the recurrent state really advances (ModelBasedEnvBase drops undeclared keys)
+    assert not torch.equal(out[keys.HIDDEN][..., 0, :, :, :, :], out[keys.HIDDEN][..., 1, :, :, :, :])
+
+
+def test_rollout_without_policy_uses_default_context(model):
+    env = PFPWorldModelEnv(model, context=_context())
+    assert env.rollout(2, break_when_any_done=False).batch_size == (2,)
+
+
+def test_k_copies_of_one_context_are_k_futures_with_a_fixed_latent(model):
+    env = PFPWorldModelEnv(model)
+    k = 4
+    out = _rollout(env, env.reset(_context().expand(k)), 3, torch.zeros(2))
+    latent = out[keys.LATENT]
+    assert not torch.allclose(latent[0], latent[1])
+    assert torch.equal(out["next", keys.LATENT], latent) and torch.equal(latent[:, :1].expand_as(latent), latent)
+    seg = out["next", keys.PRED_SEGMENTATION]
+    assert not torch.allclose(seg[0], seg[1])
+
+
+def test_same_latent_gives_the_same_rollout(model):
+    env = PFPWorldModelEnv(model)
+    context = _context(2)
+    context[keys.LATENT] = torch.randn(2, CFG.distribution.latent_dim)
+    actions = torch.tensor([0.3, -0.5])
+    a = _rollout(env, env.reset(context), 3, actions)
+    b = _rollout(env, env.reset(context), 3, actions)
+    torch.testing.assert_close(a["next", keys.PRED_SEGMENTATION], b["next", keys.PRED_SEGMENTATION])
+    with set_interaction_type(InteractionType.DETERMINISTIC):  # the present mean
+        m1, m2 = env.reset(_context()), env.reset(_context())
+    torch.testing.assert_close(m1[keys.LATENT], m2[keys.LATENT])
+
+
+def test_opposite_steering_gives_different_futures(model):
+    env = PFPWorldModelEnv(model)
+    context = _context()
+    context[keys.LATENT] = torch.zeros(CFG.distribution.latent_dim)
+    left = _rollout(env, env.reset(context), 3, torch.tensor([0.0, -1.0]))
+    right = _rollout(env, env.reset(context), 3, torch.tensor([0.0, 1.0]))
+    assert not torch.allclose(left["next", keys.PRED_SEGMENTATION], right["next", keys.PRED_SEGMENTATION])
+
+
+def test_without_action_conditioning_the_action_is_ignored():
+    env = PFPWorldModelEnv(build_model("debug").eval())
+    context = _context()
+    context[keys.LATENT] = torch.zeros(PFPConfig.preset("debug").distribution.latent_dim)
+    a = _rollout(env, env.reset(context), 2, torch.tensor([0.0, -1.0]))
+    b = _rollout(env, env.reset(context), 2, torch.tensor([0.0, 1.0]))
+    torch.testing.assert_close(a["next", keys.PRED_SEGMENTATION], b["next", keys.PRED_SEGMENTATION])
+
+
+def test_deterministic_model_has_a_zero_latent():
+    cfg = CFG.replace(distribution={"probabilistic": False})
+    env = PFPWorldModelEnv(build_model(cfg).eval())
+    state = env.reset(_context(2))
+    assert torch.equal(state[keys.LATENT], torch.zeros(2, cfg.distribution.latent_dim))
+
+
+def test_rollout_extends_a_replay_buffer(model):
+    env = PFPWorldModelEnv(model)
+    out = _rollout(env, env.reset(_context(2)), 3, torch.zeros(2))
+    buffer = ReplayBuffer(storage=LazyTensorStorage(16))
+    buffer.extend(out.reshape(-1))
+    assert len(buffer) == 6
+    assert buffer.sample(4)["next", keys.PRED_SEGMENTATION].shape == (4, CFG.data.num_classes, H, W)
+
+
+def _planners(env):
+    value = ValueOperator(lambda latent: latent.new_zeros(*latent.shape[:-1], 1), in_keys=[keys.LATENT])
+    advantage = TDLambdaEstimator(gamma=0.99, lmbda=0.95, value_network=value)
+    common = dict(planning_horizon=3, optim_steps=2, num_candidates=8, top_k=3)
+    return {"cem": CEMPlanner(env, **common), "mppi": MPPIPlanner(env, advantage, temperature=1.0, **common)}
+
+
+@pytest.mark.parametrize("name", ["cem", "mppi"])
+def test_planners_return_actions_in_the_action_spec(model, name):
+    env = PFPWorldModelEnv(model, outputs=("segmentation", "flow"))
+    planner = _planners(env)[name]
+    with torch.no_grad():
+        out = planner(env.reset(_context()))
+    action = out[keys.ACTION]
+    assert action.shape == env.action_spec.shape == (2,)
+    assert env.action_spec.is_in(action)
+    assert bool((action.abs() <= 1).all())
+
+
+def test_context_errors_say_what_to_pass(model):
+    env = PFPWorldModelEnv(model)
+    with pytest.raises(ValueError, match="needs a context"):
+        env.reset()
+    with pytest.raises(ValueError, match="needs 'pixels'"):
+        env.reset(TensorDict({keys.COMMAND: torch.zeros((), dtype=torch.long)}))
+    with pytest.raises(ValueError, match=r"must be \[\*batch, T, 3, 32, 32\]"):
+        env.reset(TensorDict({keys.PIXELS: torch.zeros(T, 3, 16, 16, dtype=torch.uint8)}))
+    with pytest.raises(ValueError, match="T >= past_frames = 3"):
+        env.reset(TensorDict({keys.PIXELS: torch.zeros(1, 3, H, W, dtype=torch.uint8)}))
+    with pytest.raises(ValueError, match="holding 'pixels'"):
+        env.reset({"frames": torch.zeros(T, 3, H, W)})
+    with pytest.raises(ValueError, match="subset of"):
+        PFPWorldModelEnv(model, outputs=("segmentation", "optical_flow"))
+
+
+def test_a_longer_context_uses_its_last_frames(model):
+    env = PFPWorldModelEnv(model)
+    context = _context()
+    longer = torch.cat([torch.zeros(2, 3, H, W, dtype=torch.uint8), context[keys.PIXELS]])
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        a = env.reset(context)
+        b = env.reset({keys.PIXELS: longer})
+    torch.testing.assert_close(a[keys.HIDDEN], b[keys.HIDDEN])
+
+
+def test_scene_reward_on_hand_made_scenes():
+    spec = BEVSpec(image_size=(32, 32), metres_per_pixel=1.0)
+    ring = ego_ring_mask(spec)
+    reward = SceneReward(ring, metres_per_pixel=0.5, progress_weight=1.0, collision_weight=10.0,
+                         off_road_weight=2.0, collision_threshold=0.5)
+    sure = lambda cls: torch.nn.functional.one_hot(torch.full((32, 32), cls), 6).permute(2, 0, 1).float() * 50  # noqa: E731
+    flow = torch.zeros(2, 32, 32)
+    flow[1] = 4.0  # the static world moves 4 px down: the ego advanced 4 px = 2 m
+    r, done, collision, off_road, progress = reward(sure(ROAD), flow)
+    assert collision.item() == pytest.approx(0.0, abs=1e-6) and off_road.item() == pytest.approx(0.0, abs=1e-6)
+    assert progress.item() == pytest.approx(2.0) and r.item() == pytest.approx(2.0, abs=1e-4) and not done.item()
+    r, done, collision, _, _ = reward(sure(VEHICLE), flow)
+    assert collision.item() == pytest.approx(1.0) and done.item() and r.item() == pytest.approx(-10.0, abs=1e-4)
+    _, _, _, off_road, progress = reward(sure(OFF_ROAD))
+    assert off_road.item() == pytest.approx(1.0) and progress.item() == 0.0
+    # a vehicle in the ring's pixels only, the ego elsewhere: full risk; the ego alone: none
+    logits = sure(EGO)
+    assert reward(logits)[2].item() == pytest.approx(0.0, abs=1e-6)
+    logits[:, ring] = sure(VEHICLE)[:, ring]
+    assert reward(logits)[2].item() == pytest.approx(1.0)
+
+
+def test_ego_ring_surrounds_the_ego():
+    spec = BEVSpec(image_size=(32, 32), metres_per_pixel=1.0)
+    ring = ego_ring_mask(spec)
+    r0, c0 = spec.ego_pixel
+    assert not ring[math.floor(r0), math.floor(c0)]  # the ego's own pixel is not in it
+    rows, cols = ring.nonzero(as_tuple=True)
+    assert rows.float().mean().item() == pytest.approx(r0, abs=0.5) and cols.float().mean().item() == pytest.approx(c0, abs=0.5)
+    with pytest.raises(ValueError, match="ring is empty"):
+        ego_ring_mask(BEVSpec(image_size=(32, 32), metres_per_pixel=10.0), margin=(0.1, 0.1))
+
+
+def test_collision_risk_is_kept_in_the_observation(model):
+    env = PFPWorldModelEnv(model)
+    out = _rollout(env, env.reset(_context()), 2, torch.zeros(2))
+    risk = out["next", COLLISION_RISK]
+    assert risk.shape == (2, 1) and bool(((risk >= 0) & (risk <= 1)).all())
