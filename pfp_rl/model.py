@@ -187,6 +187,42 @@ class PFPModel(TensorDictSequential):
         check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
         return super().forward(tensordict, *args, **kwargs)
 
+    def sample_futures(self, tensordict: TensorDictBase, num_samples: int, *,
+                       latent: torch.Tensor | None = None) -> TensorDictBase:
+        """``num_samples`` futures of one context in one batched call.
+
+        Perception, dynamics and the distributions run once on the context; the latent sampler, the
+        future predictor, the decoders and the control head then run once on all ``num_samples``
+        draws stacked in a new leading batch dim. Same outputs as ``num_samples`` calls of the model
+        with the same draws, several times faster (``benchmarks/sampled_futures.py``).
+
+        Args:
+            tensordict: the context, batch [*].
+            num_samples: K, futures per context.
+            latent: optional [K, *, L] latents to use instead of drawing them.
+
+        Shapes:
+            tensordict of batch [*] -> TensorDict of batch [K, *]
+        """
+        if not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"num_samples must be a positive int, got {num_samples!r}.")
+        check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
+        td = tensordict.exclude(keys.LATENT)
+        stages = list(self.module)
+        split = next(i for i, m in enumerate(stages) if isinstance(m, LatentSampler))
+        for stage in stages[:split]:
+            td = stage(td)
+        td = td.expand(num_samples, *td.batch_size)
+        if latent is not None:
+            expected = (num_samples, *tensordict.batch_size, self.config.distribution.latent_dim)
+            if tuple(latent.shape) != expected:
+                raise ValueError(f"sample_futures(latent=...) must have shape [K, *batch, L] = {expected}, got "
+                                 f"{tuple(latent.shape)}.")
+            td = td.clone(False).set(keys.LATENT, latent)
+        for stage in stages[split:]:
+            td = stage(td)
+        return td
+
 
 def check_model_input(tensordict: TensorDictBase, config: PFPConfig, *, needs_future: bool) -> None:
     """Raise a ValueError that says what to pass when ``tensordict`` cannot feed the model."""

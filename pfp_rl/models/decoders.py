@@ -3,6 +3,10 @@
 Each decoder is two upsampling convolutions (x2 bilinear then 3x3 conv, c=32), a 3x3 conv (c=16),
 a final 1x1 conv without activation and a bilinear interpolation to the image resolution. All
 future frames are decoded in one call: leading dims are folded into the batch.
+
+Speed (docs/PERFORMANCE.md): the convolutions run in channels-last memory format, which oneDNN
+runs faster on CPU for these narrow layers, and :class:`FutureDecoders` upsamples its input once
+for its three heads instead of once per head. Outputs are returned contiguous, as before.
 """
 from __future__ import annotations
 
@@ -10,7 +14,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pfp_rl.models.layers import ConvBnReLU, flatten_batch, unflatten_batch
+from pfp_rl.models.layers import ConvBnReLU, flatten_batch, to_channels_last, unflatten_batch
+
+
+def _upsample2(x: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
 
 
 class Decoder(nn.Module):
@@ -39,11 +47,14 @@ class Decoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x, lead = flatten_batch(x, 3)
-        x = self.up1(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
-        x = self.up2(F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False))
+        return unflatten_batch(self.decode_upsampled(_upsample2(to_channels_last(x))), lead)
+
+    def decode_upsampled(self, x: torch.Tensor) -> torch.Tensor:
+        """The layers after the first x2 upsampling: [N, in, 2h, 2w] -> [N, out, H, W] (contiguous)."""
+        x = self.up2(_upsample2(self.up1(x)))
         x = self.head(self.conv(x))
         x = F.interpolate(x, size=self.output_size, mode="bilinear", align_corners=False)
-        return unflatten_batch(x, lead)
+        return x.contiguous()
 
 
 class PositiveDepth(nn.Module):
@@ -82,4 +93,9 @@ class FutureDecoders(nn.Module):
         self.flow = Decoder(in_channels, 2, channels=channels, output_size=output_size)
 
     def forward(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        return self.segmentation(g), self.depth(g), self.flow(g)
+        x, lead = flatten_batch(g, 3)
+        x = _upsample2(to_channels_last(x))  # shared by the three heads
+        segmentation = self.segmentation.decode_upsampled(x)
+        depth = self.depth[1](self.depth[0].decode_upsampled(x))
+        flow = self.flow.decode_upsampled(x)
+        return tuple(unflatten_batch(y, lead) for y in (segmentation, depth, flow))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from pfp_rl.models.layers import ResidualBlock2d, flatten_batch, unflatten_batch
+from pfp_rl.models.layers import ResidualBlock2d, flatten_batch, to_channels_last, unflatten_batch
 from pfp_rl.models.temporal import Kernel, make_temporal_layer
 
 __all__ = ["Dynamics"]
@@ -79,10 +79,13 @@ class Dynamics(nn.Module):
                 f"check that in_channels matches the perception encoder's output channels."
             )
         x, lead = flatten_batch(x, 4)  # [N, S, C, h, w]
+        # Channels stored fastest: the 2D convs see channels_last and the temporal layers (after the
+        # transpose) channels_last_3d, which oneDNN runs faster on CPU (docs/PERFORMANCE.md).
+        x = to_channels_last(x)
         n, s = x.shape[:2]
         for i, layer in enumerate(self.temporal):
             if i > 0:
                 frames = self.spatial[i - 1](x.flatten(0, 1))
                 x = frames.unflatten(0, (n, s))
             x = layer(x.transpose(1, 2)).transpose(1, 2)  # temporal layers take time in dim 2
-        return unflatten_batch(x, lead)
+        return unflatten_batch(x.contiguous(), lead)

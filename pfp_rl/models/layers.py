@@ -56,6 +56,18 @@ class ResidualBlock2d(nn.Module):
         return self.act(self.body(x) + self.skip(x))
 
 
+def to_channels_last(x: torch.Tensor) -> torch.Tensor:
+    """The same values with the channel dim (-3) stored fastest: channels-last for [N, C, H, W].
+
+    oneDNN's CPU convolutions of our narrow layers run faster in this layout (docs/PERFORMANCE.md).
+    For [N, S, C, H, W] the layout is such that ``x.transpose(1, 2)`` is ``channels_last_3d``.
+    A no-op when ``x`` is already laid out so.
+    """
+    if x.ndim < 3 or x.stride(-3) == 1:
+        return x
+    return x.movedim(-3, -1).contiguous().movedim(-1, -3)
+
+
 def flatten_batch(x: torch.Tensor, feature_dims: int) -> tuple[torch.Tensor, torch.Size]:
     """Merge all leading batch dims of ``x`` into one, keeping the last ``feature_dims``.
 

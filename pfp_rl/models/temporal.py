@@ -121,7 +121,13 @@ class _GlobalContext(nn.Module):
             # The paper's order (Fig. 3): pool -> 1x1x1 conv -> bilinear upsampling to (H, W); the conv
             # runs on the pooled map, which is cheaper. "trilinear" to an unchanged S is exactly
             # per-frame bilinear (align_corners=False maps each frame onto itself).
-            out.append(F.interpolate(conv(pooled), size=(s, h, w), mode="trilinear", align_corners=False))
+            # From a 1x1 map, bilinear upsampling is a broadcast: expand instead (same values, no kernel).
+            up = conv(pooled)
+            if size == 1:
+                up = up.expand(-1, -1, s, h, w)
+            else:
+                up = F.interpolate(up, size=(s, h, w), mode="trilinear", align_corners=False)
+            out.append(up)
         return torch.cat(out, dim=1)
 
 

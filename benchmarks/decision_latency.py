@@ -1,0 +1,100 @@
+"""Benchmark 5: decision latency of ImitationPolicy and PlanningPolicy per control step vs real time.
+
+The real-time budget of one control step is 1 / policy frequency of the highway env
+(``make_highway_env(frame_rate=...)``, default 5 Hz: 200 ms). Timed interleaved in one process, on
+one observation of the env (``"pixels"``, ``"command"``, ``"speed"``, ``"is_init"`` False, so the
+frame history is full):
+
+* ``imitation``: :class:`~pfp_rl.policies.ImitationPolicy` (perception, dynamics, control head);
+* ``planning_cem``: :class:`~pfp_rl.policies.PlanningPolicy` with its defaults (torchrl's CEMPlanner
+  over PFPWorldModelEnv), on an action-conditioned model of the same preset;
+* ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
+
+Reported: milliseconds per decision, the fraction of the budget used, decisions per second.
+
+    python benchmarks/decision_latency.py
+    python benchmarks/decision_latency.py --quick --preset debug
+"""
+from __future__ import annotations
+
+import inspect
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import base_parser, interleaved, print_table, repeats_of, write_json  # noqa: E402
+from pfp_rl import keys  # noqa: E402
+from pfp_rl.config import PFPConfig  # noqa: E402
+from pfp_rl.envs.highway import make_highway_env  # noqa: E402
+from pfp_rl.model import build_model  # noqa: E402
+from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
+
+IS_INIT = "is_init"
+
+
+def planner_defaults() -> dict[str, Any]:
+    """PlanningPolicy's keyword defaults, read from its signature (so the table names what ran)."""
+    sig = inspect.signature(PlanningPolicy.__init__)
+    return {name: p.default for name, p in sig.parameters.items()
+            if p.default is not inspect.Parameter.empty and name in
+            ("planner", "horizon", "optim_steps", "num_candidates", "top_k", "latent")}
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = base_parser(__doc__.splitlines()[0], default_out="decision_latency.json")
+    parser.add_argument("--scenario", default="highway")
+    parser.add_argument("--frame-rate", type=int, default=5, help="the env's policy frequency, Hz")
+    args = parser.parse_args(argv)
+    repeats = repeats_of(args)
+    config = PFPConfig.preset(args.preset)
+    env = make_highway_env(args.scenario, image_size=tuple(config.data.image_size), frame_rate=args.frame_rate)
+    ranges = action_ranges(env)
+    frame_rate = float(ranges.get("frame_rate", args.frame_rate))
+    budget = 1.0 / frame_rate
+    obs = env.reset()
+    obs.set(IS_INIT, torch.zeros((), dtype=torch.bool))
+    obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, IS_INIT)
+
+    torch.manual_seed(0)
+    imitation = ImitationPolicy.for_env(build_model(config), env)
+    planning_config = config.replace(future={"action_conditioning": True})
+    planning = PlanningPolicy(build_model(planning_config))
+    # Fill the frame histories (the first call of an episode repeats the first frame).
+    for policy in (imitation, planning):
+        first = obs.clone()
+        first.set(IS_INIT, torch.ones((), dtype=torch.bool))
+        policy(first)
+    action = torch.zeros(2)
+
+    def env_step() -> None:
+        env.step(obs.clone(False).set(keys.ACTION, action))
+
+    fns = {
+        "imitation": lambda: imitation(obs.clone(False)),
+        "planning_cem": lambda: planning(obs.clone(False)),
+        "env_step": env_step,
+    }
+    timings = interleaved(fns, repeats=repeats, min_time=0.0)
+    env.close() if hasattr(env, "close") else None
+    results: dict[str, Any] = {
+        "preset": args.preset, "scenario": args.scenario, "policy_frequency_hz": frame_rate,
+        "budget_s": budget, "planner": planner_defaults(), "timings": timings,
+        "latency_s": {name: t.median for name, t in timings.items()},
+        "of_budget": {name: t.median / budget for name, t in timings.items()},
+        "real_time": {name: t.median < budget for name, t in timings.items() if name != "env_step"},
+    }
+    rows = [{"candidate": name, "ms": t.median * 1e3, "iqr_ms": (t.q75 - t.q25) * 1e3,
+             "of_budget": t.median / budget, "decisions/s": 1 / t.median} for name, t in timings.items()]
+    print_table(f"Decision latency, preset {args.preset!r}, {args.scenario} at {frame_rate:g} Hz (budget "
+                f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}", rows)
+    path = write_json(args.out, benchmark="decision_latency", args=args, results=results)
+    print(f"\nwrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Benchmark 2: K sampled futures from one context, one batched call versus K sequential calls.
+
+Candidates, timed interleaved in one process, inference mode, model in eval mode, random latents
+drawn from the present distribution:
+
+* ``loop``: K calls of the model on the context (batch 1), one future each (what a user writes);
+* ``batched``: one call of the model on the context expanded to K (perception and dynamics K times);
+* ``sample_futures``: ``PFPModel.sample_futures(context, K)``: perception, dynamics and the present
+  distribution once, the future predictor, decoders and control head once on all K latents.
+
+Goal of issue 7: at K = 8 one batched call >= 5x faster than the loop.
+
+    python benchmarks/sampled_futures.py
+    python benchmarks/sampled_futures.py --quick --preset debug
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict.nn import InteractionType, set_interaction_type
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import base_parser, interleaved, print_table, repeats_of, write_json  # noqa: E402
+from pfp_rl import keys  # noqa: E402
+from pfp_rl.config import PFPConfig  # noqa: E402
+from pfp_rl.model import build_model  # noqa: E402
+from pfp_rl.synthetic import random_batch  # noqa: E402
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = base_parser(__doc__.splitlines()[0], default_out="sampled_futures.json")
+    parser.add_argument("--ks", type=int, nargs="+", default=None, help="numbers of futures (default 1 8 32)")
+    args = parser.parse_args(argv)
+    repeats = repeats_of(args)
+    ks = args.ks or ([1, 4] if args.quick else [1, 8, 32])
+    config = PFPConfig.preset(args.preset)
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    context = random_batch(config, 1, frames=config.data.past_frames).select(keys.PIXELS, keys.COMMAND)
+
+    def loop(k: int):
+        def run() -> None:
+            for _ in range(k):
+                model(context.clone(False))
+        return run
+
+    def batched(k: int):
+        def run() -> None:
+            model(context.expand(k, *context.batch_size[1:]).clone())
+        return run
+
+    def once(k: int):
+        def run() -> None:
+            model.sample_futures(context[0], k)
+        return run
+
+    results: dict[str, Any] = {"preset": args.preset, "ks": ks, "per_k": {}}
+    rows = []
+    with torch.inference_mode(), set_interaction_type(InteractionType.RANDOM):
+        for k in ks:
+            timings = interleaved({"loop": loop(k), "batched": batched(k), "sample_futures": once(k)},
+                                  repeats=repeats)
+            per = {
+                "timings": timings,
+                "futures_per_s": {name: k / t.median for name, t in timings.items()},
+                "batched_speedup": timings["loop"].median / timings["batched"].median,
+                "sample_futures_speedup": timings["loop"].median / timings["sample_futures"].median,
+            }
+            results["per_k"][str(k)] = per
+            rows.append({"K": k, "loop_ms": timings["loop"].median * 1e3,
+                         "batched_ms": timings["batched"].median * 1e3,
+                         "sample_futures_ms": timings["sample_futures"].median * 1e3,
+                         "batched_x": per["batched_speedup"], "sample_futures_x": per["sample_futures_speedup"],
+                         "futures/s": per["futures_per_s"]["sample_futures"]})
+    goal_k = "8" if "8" in results["per_k"] else str(ks[-1])
+    results["goal"] = {"k": int(goal_k), "speedup_at_least": 5.0,
+                       "speedup": results["per_k"][goal_k]["sample_futures_speedup"]}
+    results["goal_met"] = results["goal"]["speedup"] >= 5.0
+    print_table(f"K futures from one context, preset {args.preset!r}, {repeats} repeats (medians; x = speedup "
+                "over the loop)", rows)
+    path = write_json(args.out, benchmark="sampled_futures", args=args, results=results)
+    print(f"\nwrote {path}")
+    return results
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,104 @@
+"""Smoke runs of the benchmarks (issue 7) and the batched-futures API they measure. No timing asserts."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from pfp_rl import keys
+from pfp_rl.config import PFPConfig
+from pfp_rl.model import build_model
+from pfp_rl.synthetic import random_batch
+
+ROOT = Path(__file__).resolve().parent.parent
+OURS = ("train_step", "sampled_futures", "world_model_rollout", "decision_latency")
+
+
+@pytest.fixture(scope="module")
+def quick_results(tmp_path_factory) -> Path:
+    """All our benchmarks, --quick on debug, in one subprocess (one interpreter start and torchrl import)."""
+    out = tmp_path_factory.mktemp("bench")
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--quick", "--preset", "debug", "--out-dir",
+         str(out), "--only", *OURS],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return out
+
+
+def _load(out: Path, name: str) -> dict:
+    payload = json.loads((out / f"{name}.json").read_text())
+    assert payload["benchmark"] == name
+    assert {"command", "args", "machine", "time", "results"} <= set(payload)
+    assert payload["args"]["quick"] is True and payload["args"]["preset"] == "debug"
+    return payload["results"]
+
+
+def test_train_step_json(quick_results):
+    r = _load(quick_results, "train_step")
+    for field in ("flops_per_step", "train_step_sequences_per_s", "train_step_of_conv_peak",
+                  "train_step_of_matmul_peak", "conv_peak_flop_per_s", "matmul_peak_flop_per_s", "conv_peak_shape"):
+        assert field in r, field
+    assert r["flops_per_step"] > 0 and r["train_step_of_conv_peak"] > 0
+    assert {"median", "q25", "q75", "repeats"} <= set(r["timings"]["train_step"])
+
+
+def test_sampled_futures_json(quick_results):
+    r = _load(quick_results, "sampled_futures")
+    assert r["ks"] == [1, 4]
+    for k in ("1", "4"):
+        per = r["per_k"][k]
+        assert set(per["timings"]) == {"loop", "batched", "sample_futures"}
+        assert per["sample_futures_speedup"] > 0
+    assert "goal_met" in r
+
+
+def test_world_model_rollout_json(quick_results):
+    r = _load(quick_results, "world_model_rollout")
+    assert r["horizon"] == 3
+    for batch in ("1", "4"):
+        per = r["per_batch"][batch]
+        assert set(per["timings"]) == {"pfp_env", "pfp_direct", "dreamer_env", "dreamer_direct"}
+        assert per["pfp_env_overhead"] > 0 and per["dreamer_env_overhead"] > 0
+        assert per["flops_per_step"]["pfp_env"] > 0 and per["flops_per_step"]["dreamer_env"] > 0
+    assert r["parameters"]["dreamer_per_step_modules"] > 0
+
+
+def test_decision_latency_json(quick_results):
+    r = _load(quick_results, "decision_latency")
+    assert set(r["latency_s"]) == {"imitation", "planning_cem", "env_step"}
+    assert r["budget_s"] == pytest.approx(1 / r["policy_frequency_hz"])
+    assert r["planner"]["planner"] == "cem"
+
+
+def test_summary_json(quick_results):
+    summary = json.loads((quick_results / "summary.json").read_text())
+    assert summary["failed"] == []
+    assert set(summary["goals"]) == set(OURS) - {"decision_latency"}
+
+
+def test_sample_futures_matches_one_call_per_latent():
+    """PFPModel.sample_futures (what benchmark 2 times) gives the outputs of K separate calls."""
+    cfg = PFPConfig.preset("debug")
+    model = build_model(cfg).eval()
+    context = random_batch(cfg, 2, frames=cfg.data.past_frames).select(keys.PIXELS, keys.COMMAND)
+    latent = torch.randn(3, 2, cfg.distribution.latent_dim)
+    with torch.no_grad():
+        futures = model.sample_futures(context, 3, latent=latent)
+        assert futures.batch_size == (3, 2)
+        for i in range(3):
+            one = model(context.clone().set(keys.LATENT, latent[i]))
+            for key in (keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW, keys.CONTROL_SPEED):
+                torch.testing.assert_close(futures.get(key)[i], one.get(key))
+        drawn = model.sample_futures(context, 4)
+    assert drawn.get(keys.LATENT).shape == (4, 2, cfg.distribution.latent_dim)
+    assert drawn.get(keys.LATENT).std(0).min() > 0  # independent draws, not one latent copied
+    with pytest.raises(ValueError, match=r"must have shape \[K, \*batch, L\]"):
+        model.sample_futures(context, 3, latent=latent[:, :1])
