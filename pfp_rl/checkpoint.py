@@ -1,0 +1,229 @@
+"""Training checkpoints: model, optimiser, step, config and RNG states in one file, written atomically.
+
+A checkpoint is a plain dict saved with ``torch.save`` and read back with ``weights_only=True``
+(only tensors, numbers, strings and containers: no pickled code runs on load):
+
+=================  ==========================================================================
+key                content
+=================  ==========================================================================
+``format``         ``"pfp_rl.checkpoint"``, ``version`` (int)
+``config``         ``PFPConfig.to_dict()`` of the model
+``model``          the model's ``state_dict()``
+``optimizer``      the optimiser's ``state_dict()`` or None
+``step``           optimisation steps done
+``rng``            torch / CUDA / numpy / python RNG states (:func:`rng_state`)
+``extra``          anything else the trainer needs to resume (plain types)
+=================  ==========================================================================
+
+``save_checkpoint`` writes to a temporary file in the same folder, flushes and fsyncs it, then
+renames it over the target with ``os.replace``, so a crash mid-write leaves the previous file intact.
+
+Examples:
+    >>> from pfp_rl.model import build_model
+    >>> model = build_model("debug")
+    >>> save_checkpoint("/tmp/pfp_ckpt.pt", model=model, step=0)  # doctest: +SKIP
+    >>> load_model("/tmp/pfp_ckpt.pt").config.name  # doctest: +SKIP
+    'debug'
+"""
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pfp_rl.config import PFPConfig
+from pfp_rl.model import PFPModel, build_model
+
+__all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "load_model", "rng_state", "set_rng_state"]
+
+FORMAT = "pfp_rl.checkpoint"
+VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that is missing, truncated, not ours, or does not fit the requested config."""
+
+
+def rng_state() -> dict[str, Any]:
+    """The global RNG states of torch, CUDA (if initialised), numpy and python, as plain types."""
+    np_state = np.random.get_state()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"name": np_state[0], "keys": torch.from_numpy(np_state[1].astype(np.int64)),
+                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "python": _tuples_to_lists(random.getstate()),
+    }
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    torch.set_rng_state(state["torch"].cpu())
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
+    random.setstate(_lists_to_tuples(state["python"]))
+    if "cuda" in state and torch.cuda.is_available():
+        cuda = state["cuda"][: torch.cuda.device_count()]
+        torch.cuda.set_rng_state_all([s.cpu() for s in cuda])
+
+
+def _tuples_to_lists(x: Any) -> Any:
+    return [_tuples_to_lists(v) for v in x] if isinstance(x, (tuple, list)) else x
+
+
+def _lists_to_tuples(x: Any) -> Any:
+    return tuple(_lists_to_tuples(v) for v in x) if isinstance(x, list) else x
+
+
+def save_checkpoint(
+    path: str | os.PathLike,
+    *,
+    model: PFPModel,
+    optimizer: torch.optim.Optimizer | None = None,
+    step: int = 0,
+    config: PFPConfig | None = None,
+    extra: dict[str, Any] | None = None,
+    rng: bool = True,
+) -> Path:
+    """Write a checkpoint atomically: a temporary file, fsync, then ``os.replace`` over ``path``.
+
+    Args:
+        path: target file; its folder is created.
+        model: the model (a ``DistributedDataParallel`` wrapper's ``.module``, not the wrapper).
+        optimizer: its state is stored to resume training.
+        step: optimisation steps done.
+        config: defaults to ``model.config``.
+        extra: more plain-typed state to resume (e.g. whether the perception encoder is frozen).
+        rng: store the global RNG states, restored by the trainer on resume.
+
+    Returns:
+        The path written.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    config = config or model.config
+    payload = {
+        "format": FORMAT,
+        "version": VERSION,
+        "config": config.to_dict(),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "step": int(step),
+        "rng": rng_state() if rng else None,
+        "extra": dict(extra or {}),
+    }
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def _fsync_dir(folder: Path) -> None:
+    """Make the rename durable too (not possible on every platform)."""
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device | None = "cpu") -> dict[str, Any]:
+    """Read a checkpoint written by :func:`save_checkpoint`.
+
+    Raises:
+        CheckpointError: the file is missing, truncated or corrupt, or not a pfp_rl checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"No checkpoint at {str(path)!r}. Pass the file written by `pfp-rl train` "
+                              f"(RUN/checkpoints/latest.pt).")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as error:  # torch raises RuntimeError, EOFError, UnpicklingError, ... on bad files
+        raise CheckpointError(
+            f"Cannot read checkpoint {str(path)!r} ({path.stat().st_size} bytes): {type(error).__name__}: "
+            f"{error}. The file is truncated or corrupt; use an earlier checkpoint or retrain."
+        ) from error
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{str(path)!r} is not a pfp_rl checkpoint (no format={FORMAT!r} entry).")
+    if payload.get("version", 0) > VERSION:
+        raise CheckpointError(f"{str(path)!r} has checkpoint version {payload['version']}; this pfp_rl reads "
+                              f"up to {VERSION}. Upgrade pfp_rl.")
+    return payload
+
+
+def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint") -> PFPConfig:
+    """The :class:`PFPConfig` stored in a loaded checkpoint."""
+    try:
+        return PFPConfig.from_dict(payload["config"])
+    except (KeyError, TypeError, ValueError) as error:
+        raise CheckpointError(f"The config stored in {source} is not valid for this pfp_rl: {error}") from error
+
+
+def check_same_config(stored: PFPConfig, expected: PFPConfig, *, source: str = "the checkpoint",
+                      ignore: tuple[str, ...] = ("train", "name")) -> None:
+    """Raise a CheckpointError listing the fields where two configs differ (``ignore``d parts aside)."""
+    a, b = stored.to_dict(), expected.to_dict()
+    diffs = [
+        f"{part}.{field}: checkpoint {a[part][field]!r} vs requested {b[part][field]!r}"
+        for part in a if part not in ignore and isinstance(a[part], dict)
+        for field in a[part] if a[part][field] != b[part].get(field)
+    ]
+    if diffs:
+        raise CheckpointError(
+            f"{source} was trained with another model config ({'; '.join(diffs)}). Use the matching "
+            f"--preset / config, or start a new run in another folder."
+        )
+
+
+def load_state(model: PFPModel, state: dict[str, torch.Tensor], *, source: str = "the checkpoint") -> None:
+    """``model.load_state_dict(state)`` with a CheckpointError that names the mismatching entries."""
+    try:
+        model.load_state_dict(state)
+    except RuntimeError as error:
+        raise CheckpointError(f"The weights in {source} do not fit this model: {error}") from error
+
+
+def load_model(
+    path: str | os.PathLike, *, device: str | torch.device | None = None, config: PFPConfig | None = None,
+    latent_source: str = "present",
+) -> PFPModel:
+    """The model stored in a checkpoint, built from the checkpoint's own config, in eval mode.
+
+    Args:
+        path: a file written by :func:`save_checkpoint`.
+        device: where to put the model (default: CPU).
+        config: if given, the checkpoint must have been trained with this model config
+            (the ``train`` part may differ); a mismatch raises a CheckpointError.
+        latent_source: ``"present"`` (inference), ``"future"`` or ``"none"``.
+    """
+    payload = load_checkpoint(path, map_location="cpu")
+    stored = checkpoint_config(payload, source=str(path))
+    if config is not None:
+        check_same_config(stored, config, source=str(path))
+    model = build_model(stored, latent_source=latent_source)  # type: ignore[arg-type]
+    load_state(model, payload["model"], source=str(path))
+    if payload["extra"].get("perception_frozen"):
+        model.parts["perception"].freeze_semantic()
+    return model.to(device or "cpu").eval()

@@ -1,0 +1,41 @@
+"""``pfp-rl demo``: collect expert data, train the cpu preset briefly, evaluate, draw sampled futures.
+
+Takes about 10 minutes on 2 CPU cores and ends by printing where the data, checkpoint, tables and
+pictures are. ``--quick`` is a one-minute smoke run on the debug preset.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="end to end: collect, train, evaluate, visualize",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="pfp_demo", help="output folder (default ./pfp_demo); reused if it exists")
+    p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about a minute)")
+    p.add_argument("--train-minutes", type=float, default=None, help="training time budget (default 5, quick 1)")
+    p.add_argument("--workers", type=int, default=2, help="collection worker processes (default 2)")
+    p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: robust on a shared machine; 0 = torch's default)")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.demo import run_demo
+    from pfp_rl.train import TrainingDiverged
+
+    try:
+        run_demo(args.out, quick=args.quick, device=args.device, workers=args.workers,
+                 train_minutes=args.train_minutes, progress=not args.no_progress,
+                 threads=args.threads or None)
+    except TrainingDiverged as err:
+        print(f"pfp-rl demo: training diverged: {err}", file=sys.stderr)
+        return 3
+    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        print(f"pfp-rl demo: error: {err}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,121 @@
+"""``pfp-rl train``: train a preset (or a variant of it) on collected expert data.
+
+Examples:
+    pfp-rl train --data data/intersection data/roundabout --eval-data data/test --preset cpu --out runs/cpu
+    pfp-rl train ... --out runs/cpu --resume                        # continue where it stopped
+    pfp-rl train ... --set dynamics.model=static --out runs/static  # the paper's Static baseline
+    torchrun --nproc_per_node 2 -m pfp_rl.cli.train --data ... --out runs/ddp   # one process per rank
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from pfp_rl.config import PRESETS, PFPConfig
+
+
+def parse_overrides(config: PFPConfig, items: list[str]) -> PFPConfig:
+    """Apply ``part.field=value`` overrides (values parsed as JSON, else taken as strings)."""
+    changes: dict[str, dict] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        part, dot, name = key.partition(".")
+        if not sep or not dot:
+            raise ValueError(f"--set expects PART.FIELD=VALUE (e.g. dynamics.model=static), got {item!r}.")
+        if part not in config.to_dict() or not isinstance(config.to_dict()[part], dict):
+            raise ValueError(f"Unknown config part {part!r} in --set {item!r}; parts: "
+                             f"{[k for k, v in config.to_dict().items() if isinstance(v, dict)]}.")
+        if name not in config.to_dict()[part]:
+            raise ValueError(f"Unknown field {name!r} of {part!r} in --set {item!r}; fields: "
+                             f"{sorted(config.to_dict()[part])}.")
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        changes.setdefault(part, {})[name] = tuple(value) if isinstance(value, list) else value
+    return config.replace(**changes) if changes else config
+
+
+def add_config_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="cpu", choices=PRESETS, help="model / training preset (default cpu)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="PART.FIELD=VALUE",
+                   help="change one config field, e.g. --set distribution.probabilistic=false (repeatable)")
+
+
+def build_config(args: argparse.Namespace) -> PFPConfig:
+    config = parse_overrides(PFPConfig.preset(args.preset), args.overrides)
+    train = {name: getattr(args, name) for name in ("steps", "batch_size", "lr", "pretrain_steps", "seed",
+                                                     "eval_every", "checkpoint_every", "log_every")
+             if getattr(args, name, None) is not None}
+    return config.replace(train=train) if train else config
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("train", help="train the model on expert data", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_arguments(p)
+    p.set_defaults(func=run)
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="dataset folders from `pfp-rl collect`")
+    p.add_argument("--eval-data", nargs="+", default=None, metavar="PATH",
+                   help="held-out dataset folders for the periodic evaluation (default: fixed training batches)")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, logs, summary)")
+    add_config_arguments(p)
+    p.add_argument("--steps", type=int, help="optimisation steps (default: the preset's)")
+    p.add_argument("--batch-size", type=int, help="sequences per step and rank")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 3e-4)")
+    p.add_argument("--pretrain-steps", type=int, help="single-frame perception pre-training steps, then frozen")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--eval-every", type=int)
+    p.add_argument("--checkpoint-every", type=int)
+    p.add_argument("--log-every", type=int)
+    p.add_argument("--eval-sequences", type=int, default=16, help="sequences of the periodic evaluation")
+    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+                   help="stop (with a checkpoint) after this many minutes of training")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch threads per process (default: torch's; 1 is safest on a shared machine)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.train import TrainingDiverged, train
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    try:
+        config = build_config(args)
+        result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
+                       resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
+                       time_budget_s=None if args.time_budget is None else 60 * args.time_budget)
+    except TrainingDiverged as err:
+        print(f"pfp-rl train: training diverged: {err}", file=sys.stderr)
+        return 3
+    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        print(f"pfp-rl train: error: {err}", file=sys.stderr)
+        return 2
+    if result.rank_digests and len(result.rank_digests) > 1 and len(set(result.rank_digests)) > 1:
+        print("pfp-rl train: warning: ranks ended with different weights", file=sys.stderr)
+    if os.environ.get("RANK", "0") == "0":
+        print(f"trained {result.step} steps in {result.seconds:.0f} s ({result.stopped}); checkpoint {result.checkpoint}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point for ``python -m pfp_rl.cli.train`` (what torchrun runs on each rank)."""
+    parser = argparse.ArgumentParser(prog="pfp-rl train", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    _add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""``pfp-rl visualize``: pictures of K sampled futures per sequence (the paper's Figs. 4-5).
+
+Example: ``pfp-rl visualize --checkpoint runs/cpu/checkpoints/latest.pt --data data/test --out runs/cpu/pictures``
+writes ``sequence_<i>.png`` and ``sequence_<i>.gif``.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from pfp_rl.cli.evaluate import default_out
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("visualize", help="PNG / GIF pictures of sampled futures",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", required=True, help="a checkpoint written by `pfp-rl train`")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="dataset folders to draw sequences from")
+    p.add_argument("--out", default=None, help="output folder (default RUN/pictures)")
+    p.add_argument("--sequences", type=int, default=3, help="sequences to draw (default 3)")
+    p.add_argument("--samples", type=int, default=3, help="futures sampled per sequence (default 3)")
+    p.add_argument("--seed", type=int, default=7, help="which windows are drawn")
+    p.add_argument("--no-gif", action="store_true", help="PNG only")
+    p.add_argument("--device", default=None)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pfp_rl.checkpoint import CheckpointError, load_model
+    from pfp_rl.distributed import default_device
+    from pfp_rl.sources import fixed_batches
+    from pfp_rl.visualize import visualize
+
+    out = args.out or default_out(args.checkpoint).with_name("pictures")
+    try:
+        model = load_model(args.checkpoint, device=args.device or default_device())
+        batches = fixed_batches(list(args.data), model.config, sequences=args.sequences,
+                                batch_size=args.sequences, seed=args.seed)
+        paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples,
+                          gif=not args.no_gif)
+    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        print(f"pfp-rl visualize: error: {err}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(path)
+    return 0

@@ -1,0 +1,152 @@
+"""The end-to-end demo: collect expert data, train, evaluate, draw sampled futures.
+
+:func:`run_demo` is ``pfp-rl demo``. Under ``OUT`` it writes::
+
+    OUT/data/<scenario>, OUT/data/test_<scenario>   training and held-out expert datasets
+    OUT/run/                                        the training run (checkpoints, logs)
+    OUT/run/eval/eval.md, eval.json                 Tables 1, 2 and 4 with the Repeat-frame baseline
+    OUT/run/pictures/sequence_<i>.png, .gif         sampled futures (Figs. 4-5)
+    OUT/demo_summary.json                           the stage times and where everything is
+
+Datasets and a finished run already in ``OUT`` are reused, so a second call only redoes what is
+missing. The default size fits in about 10 minutes on 2 CPU cores; ``quick=True`` is a one-minute
+smoke run on the debug preset.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from pfp_rl.config import PFPConfig
+
+__all__ = ["DemoSize", "DEMO_SIZES", "run_demo"]
+
+
+@dataclass(frozen=True)
+class DemoSize:
+    """How much the demo does."""
+
+    preset: str
+    episodes: dict[str, int]
+    """Training episodes per scenario."""
+    test_episodes: dict[str, int]
+    steps: int
+    batch_size: int
+    pretrain_steps: int
+    train_minutes: float
+    """Training stops after this long even if ``steps`` are not done."""
+    eval_sequences: int
+    pictures: int
+    duration: float | None = None
+    """Episode time limit in seconds (None: the scenario's own)."""
+
+
+DEMO_SIZES = {
+    "full": DemoSize(preset="cpu", episodes={"intersection": 20, "roundabout": 20},
+                     test_episodes={"intersection": 4, "roundabout": 4}, steps=600, batch_size=4,
+                     pretrain_steps=40, train_minutes=5.0, eval_sequences=32, pictures=3),
+    "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
+                      test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
+                      train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0),
+}
+
+
+def _collect(path: Path, scenario: str, episodes: int, *, seed: int, size: DemoSize, image_size, workers: int,
+             progress: bool) -> None:
+    from pfp_rl.data import MANIFEST, collect_expert_data
+
+    have = json.loads((path / MANIFEST).read_text())["episodes"] if (path / MANIFEST).exists() else 0
+    if have >= episodes:
+        return
+    collect_expert_data(path, scenario, episodes - have, seed=seed + have, image_size=tuple(image_size),
+                        duration=size.duration, workers=workers, progress=progress)
+
+
+def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str | None = None, workers: int = 2,
+             train_minutes: float | None = None, progress: bool = True, threads: int | None = 1) -> dict:
+    """Collect, train, evaluate and visualize; returns (and writes) the summary with the stage times.
+
+    Args:
+        threads: torch threads of this process (None: torch's default). One is the default because
+            on a shared 2-core machine two OpenMP threads that get descheduled made each training
+            step about 10x slower (measured: 2.2 s vs 22 s per step while other jobs ran).
+    """
+    if threads is not None:
+        torch.set_num_threads(threads)
+    from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
+    from pfp_rl.train import train
+    from pfp_rl.visualize import visualize
+
+    size = DEMO_SIZES["quick" if quick else "full"]
+    out = Path(out)
+    config = PFPConfig.preset(size.preset)
+    image_size = config.data.image_size
+    eval_every = max(1, size.steps // 4)
+    config = config.replace(train={"steps": size.steps, "batch_size": size.batch_size,
+                                   "pretrain_steps": size.pretrain_steps, "eval_every": eval_every,
+                                   "checkpoint_every": max(1, size.steps // 8), "log_every": max(1, size.steps // 60)})
+    times: dict[str, float] = {}
+
+    def stage(name: str):
+        print(f"\n== {name} ==", flush=True)
+        return time.monotonic()
+
+    start = stage(f"1/4 collect expert data ({sum(size.episodes.values())} + {sum(size.test_episodes.values())} "
+                  f"episodes, {workers} workers)")
+    train_paths, test_paths = [], []
+    for scenario, n in size.episodes.items():
+        train_paths.append(out / "data" / scenario)
+        _collect(train_paths[-1], scenario, n, seed=0, size=size, image_size=image_size, workers=workers,
+                 progress=progress)
+    for scenario, n in size.test_episodes.items():
+        test_paths.append(out / "data" / f"test_{scenario}")
+        _collect(test_paths[-1], scenario, n, seed=10_000, size=size, image_size=image_size, workers=workers,
+                 progress=progress)
+    times["collect"] = time.monotonic() - start
+
+    minutes = train_minutes if train_minutes is not None else size.train_minutes
+    start = stage(f"2/4 train the {size.preset} preset (up to {size.steps} steps or {minutes:g} min)")
+    run_dir = out / "run"
+    ckpt = run_dir / "checkpoints" / "latest.pt"
+    result = train(config, data=train_paths, eval_data=test_paths, out=run_dir, device=device,
+                   resume=ckpt.exists(), time_budget_s=60 * minutes, progress=progress,
+                   eval_sequences=min(8, size.eval_sequences))
+    times["train"] = time.monotonic() - start
+
+    start = stage(f"3/4 evaluate on {size.eval_sequences} held-out sequences")
+    report = evaluate_checkpoint(ckpt, test_paths, sequences=size.eval_sequences, batch_size=8, num_samples=4,
+                                 device=device)
+    md, js = write_report(report, run_dir / "eval")
+    times["evaluate"] = time.monotonic() - start
+
+    start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
+    from pfp_rl.checkpoint import load_model
+    from pfp_rl.sources import fixed_batches
+
+    model = load_model(ckpt, device=device)
+    batches = fixed_batches(test_paths, model.config, sequences=size.pictures, batch_size=size.pictures, seed=7)
+    pictures = visualize(model, batches, run_dir / "pictures", sequences=size.pictures, num_samples=3)
+    times["visualize"] = time.monotonic() - start
+
+    summary = {
+        "data": [str(p) for p in train_paths], "test_data": [str(p) for p in test_paths],
+        "checkpoint": str(ckpt), "steps": result.step, "stopped": result.stopped,
+        "eval_markdown": str(md), "eval_json": str(js), "pictures": [str(p) for p in pictures],
+        "seconds": {k: round(v, 1) for k, v in times.items()}, "total_seconds": round(sum(times.values()), 1),
+        "torch_threads": torch.get_num_threads(),
+    }
+    (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
+    print("\n" + format_markdown(report, per_horizon=False))
+    print("== done ==")
+    print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
+          + f" (total {sum(times.values()) / 60:.1f} min)")
+    print(f"data:        {', '.join(summary['data'])}  (held out: {', '.join(summary['test_data'])})")
+    print(f"checkpoint:  {ckpt}  ({result.step} steps, stopped by {result.stopped})")
+    print(f"logs:        {run_dir / 'logs' / 'scalars'}")
+    print(f"tables:      {md}  and  {js}")
+    print(f"pictures:    {', '.join(summary['pictures'])}  (+ .gif)")
+    return summary

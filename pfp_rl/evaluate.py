@@ -1,0 +1,365 @@
+"""The paper's evaluation tables (section 4.2) for any checkpoint, per future horizon.
+
+For every held-out sequence the model sees the T past frames and predicts N_f future frames:
+
+- **Table 1** (future prediction): segmentation mean IoU (↑, pooled over the data set per horizon),
+  depth SILog (↓, per image, averaged), flow EPE (↓, per image, averaged) and M_perception, the mean
+  % improvement over *Repeat frame*, the baseline that repeats the present frame's labels for every
+  future frame. Rows: Repeat frame; the model with one latent sample from the present distribution;
+  with the mean latent; best of N samples (per sequence and task, the sample closest to the truth
+  over the whole future: an oracle that rewards covering the true future).
+- **Table 2** (DDM, ↓): ``min_s d(Y, S_s) - E[d(S, S')]`` over N samples, d = 1 - IoU, SILog, EPE.
+- **Table 4** (control): speed and steering MAE balanced by steering bins, for the present frame
+  and the control head's linear extrapolation to the next N_c - 1 frames.
+
+The static and deterministic baselines of the paper are other configs (``dynamics.model="static"``,
+``distribution.probabilistic=False``): train them and evaluate their checkpoints the same way.
+:func:`evaluate` returns a JSON-able dict; :func:`write_report` writes ``eval.json`` and ``eval.md``.
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Iterable
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, set_interaction_type
+
+from pfp_rl import keys
+from pfp_rl.metrics import (
+    DDM_DISTANCES,
+    balanced_control_mae,
+    differential_entropy,
+    diversity_distance,
+    epe,
+    iou,
+    m_perception,
+    silog,
+)
+from pfp_rl.model import PFPModel
+
+__all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown", "TASKS"]
+
+TASKS = ("segmentation", "depth", "flow")
+FRAME_RATE = 5.0  # Hz, as the collected data and the paper
+
+
+def repeat_frame(batch: TensorDictBase, *, present_index: int, future_frames: int) -> dict[str, torch.Tensor]:
+    """The Repeat-frame baseline: the present frame's labels as the prediction of every future frame.
+
+    Depth pixels without a valid present label get the image's median valid depth (the metrics take
+    the log of every pixel that is valid in the *future* label).
+
+    Shapes:
+        batch entries [B, S, ...] -> segmentation [B, N_f, H, W], depth [B, N_f, 1, H, W], flow [B, N_f, 2, H, W]
+    """
+    t = present_index
+    depth = batch.get(keys.DEPTH)[:, t]
+    valid = batch.get(keys.DEPTH_VALID)[:, t].bool()
+    fill = torch.stack([d[v].median() if v.any() else d.new_tensor(1.0) for d, v in zip(depth, valid)])
+    depth = torch.where(valid, depth, fill[:, None, None, None]).clamp_min(1e-3)
+    rep = lambda x: x.unsqueeze(1).expand(x.shape[0], future_frames, *x.shape[1:])  # noqa: E731
+    return {"segmentation": rep(batch.get(keys.SEGMENTATION)[:, t]), "depth": rep(depth),
+            "flow": rep(batch.get(keys.FLOW)[:, t])}
+
+
+def _or_nan(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
+    """``distance(a, b, valid)``, NaN for an image without a single valid pixel (left out of means)."""
+    if valid is not None and not valid.any():
+        return torch.tensor(float("nan"))
+    return distance(a, b, valid)
+
+
+def _distances(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE)."""
+    b, n_f = target["segmentation"].shape[:2]
+    out = torch.empty(b, n_f, len(TASKS))
+    for i in range(b):
+        for j in range(n_f):
+            for k, task in enumerate(TASKS):
+                valid = target[f"{task}_valid"][i, j : j + 1]
+                out[i, j, k] = _or_nan(DDM_DISTANCES[task], pred[task][i, j : j + 1], target[task][i, j : j + 1],
+                                       valid)
+    return out
+
+
+class _Accumulator:
+    """Per-horizon sums for one method: pooled segmentation labels, per-image depth / flow errors."""
+
+    def __init__(self) -> None:
+        self.labels: list[torch.Tensor] = []
+        self.depth: list[torch.Tensor] = []
+        self.flow: list[torch.Tensor] = []
+
+    def add(self, pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> None:
+        self.labels.append(pred["segmentation"].to(torch.uint8))
+        b, n_f = pred["segmentation"].shape[:2]
+        d = torch.empty(b, n_f)
+        f = torch.empty(b, n_f)
+        for i in range(b):
+            for j in range(n_f):
+                d[i, j] = _or_nan(silog, pred["depth"][i, j], target["depth"][i, j], target["depth_valid"][i, j])
+                f[i, j] = _or_nan(epe, pred["flow"][i, j : j + 1], target["flow"][i, j : j + 1],
+                                  target["flow_valid"][i, j : j + 1])
+        self.depth.append(d)
+        self.flow.append(f)
+
+    def per_horizon(self, seg_target: torch.Tensor, num_classes: int) -> dict[str, list[float]]:
+        labels = torch.cat(self.labels)
+        seg = [float(iou(labels[:, j].long(), seg_target[:, j].clamp_min(0), num_classes,
+                         valid=seg_target[:, j] >= 0)[1]) for j in range(labels.shape[1])]
+        return {"segmentation": seg, "depth": torch.cat(self.depth).nanmean(0).tolist(),
+                "flow": torch.cat(self.flow).nanmean(0).tolist()}
+
+
+def _targets(batch: TensorDictBase, t: int, n_f: int) -> dict[str, torch.Tensor]:
+    fut = slice(t + 1, t + 1 + n_f)
+    seg = batch.get(keys.SEGMENTATION)[:, fut]
+    return {"segmentation": seg.clamp_min(0), "segmentation_valid": seg >= 0,
+            "depth": batch.get(keys.DEPTH)[:, fut], "depth_valid": batch.get(keys.DEPTH_VALID)[:, fut].bool(),
+            "flow": batch.get(keys.FLOW)[:, fut], "flow_valid": batch.get(keys.FLOW_VALID)[:, fut].bool()}
+
+
+def _prediction(td: TensorDictBase) -> dict[str, torch.Tensor]:
+    return {"segmentation": td.get(keys.PRED_SEGMENTATION).argmax(-3).cpu(), "depth": td.get(keys.PRED_DEPTH).cpu(),
+            "flow": td.get(keys.PRED_FLOW).cpu()}
+
+
+@torch.no_grad()
+def evaluate(
+    model: PFPModel,
+    batches: Iterable[TensorDictBase],
+    *,
+    num_samples: int = 4,
+    device: str | torch.device | None = None,
+) -> dict:
+    """Tables 1, 2 and 4 of the paper on ``batches`` (each ``[B]`` with ``[B, S, ...]`` entries).
+
+    Args:
+        model: any :class:`PFPModel` (probabilistic or not, any temporal model).
+        batches: held-out sequences of at least ``T + N_f`` frames.
+        num_samples: N latent samples per sequence (best-of-N, DDM), >= 2; drawn in one batched
+            call on the batch repeated along a new leading dim.
+
+    Returns:
+        A JSON-able dict: ``perception[method]`` (per-horizon lists of ``segmentation``, ``depth``,
+        ``flow``, ``m_perception`` and their ``mean`` over horizons), ``diversity`` (DDM per task),
+        ``control`` (balanced MAE per extrapolation step), ``present_entropy``.
+    """
+    if num_samples < 2:
+        raise ValueError(f"num_samples must be >= 2 (best-of-N and DDM compare samples), got {num_samples}.")
+    config = model.config
+    data = config.data
+    t, n_f, n_c, k = data.present_index, data.future_frames, data.control_horizon, data.num_classes
+    device = torch.device(device) if device is not None else next(model.parameters()).device
+    model = model.to(device).eval()
+    present = model.with_latent_source("present")
+    best_name = f"best_of_{num_samples}"
+    methods = {name: _Accumulator() for name in ("repeat_frame", "sample", "mean_latent", best_name)}
+    ddm: list[torch.Tensor] = []
+    seg_targets, entropies, ctrl_pred, ctrl_true, ctrl_steer = [], [], [], [], []
+    sequences = 0
+    for batch in batches:
+        batch = batch.to(device)
+        _check_batch(batch, config)
+        target = {key: (v.cpu() if v is not None else None) for key, v in _targets(batch, t, n_f).items()}
+        seg_targets.append(torch.where(target["segmentation_valid"], target["segmentation"], -1))
+        sequences += batch.shape[0]
+        methods["repeat_frame"].add(repeat_frame(batch.cpu(), present_index=t, future_frames=n_f), target)
+
+        sampled = present(batch.expand(num_samples, *batch.batch_size).clone(False))
+        samples = _prediction(sampled)  # [N, B, N_f, ...]
+        methods["sample"].add({key: v[0] for key, v in samples.items()}, target)
+        with set_interaction_type(InteractionType.DETERMINISTIC):
+            methods["mean_latent"].add(_prediction(present(batch.clone(False))), target)
+
+        dist = torch.stack([_distances({key: v[s] for key, v in samples.items()}, target)
+                            for s in range(num_samples)])  # [N, B, N_f, 3]
+        best = dist.nanmean(2).argmin(0)  # [B, 3]: per sequence and task, the closest sample overall
+        rows = torch.arange(batch.shape[0])
+        methods[best_name].add({task: samples[task][best[:, i], rows] for i, task in enumerate(TASKS)}, target)
+        ddm.append(_ddm(samples, target))
+
+        if keys.PRESENT_SCALE in sampled.keys(include_nested=True):
+            entropies.append(differential_entropy(sampled.get(keys.PRESENT_SCALE)[0]).cpu())
+        steps = torch.arange(n_c, device=device, dtype=torch.float32)
+        out = {name: sampled.get((keys.CONTROL, name))[0].cpu() for name in
+               ("speed", "acceleration", "steering", "steering_rate")}
+        steps = steps.cpu()[None, :]
+        ctrl_pred.append(torch.stack([out["speed"] + steps * out["acceleration"],
+                                      out["steering"] + steps * out["steering_rate"]], -1))  # [B, N_c, 2]
+        window = slice(t, t + n_c)
+        ctrl_true.append(torch.cat([batch.get(keys.SPEED)[:, window], batch.get(keys.STEERING)[:, window]], -1).cpu())
+        ctrl_steer.append(batch.get(keys.STEERING)[:, t, 0].cpu())
+    if sequences == 0:
+        raise ValueError("evaluate() got no batches; pass a non-empty iterable of held-out sequences.")
+
+    seg_target = torch.cat(seg_targets)
+    perception = {name: acc.per_horizon(seg_target, k) for name, acc in methods.items()}
+    base = perception["repeat_frame"]
+    for scores in perception.values():
+        scores["m_perception"] = [_m_perception({task: scores[task][j] for task in TASKS},
+                                                {task: base[task][j] for task in TASKS}) for j in range(n_f)]
+    for scores in perception.values():
+        mean = {task: _nanmean(scores[task]) for task in TASKS}
+        mean["m_perception"] = _m_perception(mean, {task: _nanmean(base[task]) for task in TASKS})
+        scores["mean"] = mean
+    ddm_all = torch.cat(ddm)  # [sequences, N_f, 3]
+    diversity = {task: ddm_all[..., i].nanmean(0).tolist() for i, task in enumerate(TASKS)}
+    diversity["mean"] = {task: _nanmean(diversity[task]) for task in TASKS}
+    pred, true, steer = torch.cat(ctrl_pred), torch.cat(ctrl_true), torch.cat(ctrl_steer)
+    control = {
+        name: [float(balanced_control_mae(pred[:, i, c], true[:, i, c], steer)) for i in range(n_c)]
+        for c, name in enumerate(("speed", "steering"))
+    }
+    entropy = torch.cat(entropies) if entropies else None
+    return {
+        "config": config.name,
+        "temporal_model": config.dynamics.model,
+        "probabilistic": config.distribution.probabilistic,
+        "sequences": sequences,
+        "num_samples": num_samples,
+        "horizons": list(range(1, n_f + 1)),
+        "frame_rate": FRAME_RATE,
+        "methods": list(methods),
+        "perception": perception,
+        "diversity": diversity,
+        "control": control,
+        "present_entropy": None if entropy is None else {"mean": float(entropy.mean()), "std": float(entropy.std())},
+    }
+
+
+def evaluate_checkpoint(
+    checkpoint: str | Path,
+    data: str | Path | list,
+    *,
+    sequences: int = 64,
+    batch_size: int = 8,
+    num_samples: int = 4,
+    device: str | torch.device | None = None,
+    seed: int = 1234,
+) -> dict:
+    """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`."""
+    from pfp_rl.checkpoint import load_model
+    from pfp_rl.sources import fixed_batches
+
+    model = load_model(checkpoint, device=device)
+    batches = fixed_batches(data if isinstance(data, list) else [data], model.config, sequences=sequences,
+                            batch_size=batch_size, seed=seed)
+    report = evaluate(model, batches, num_samples=num_samples, device=device)
+    report["checkpoint"] = str(checkpoint)
+    report["data"] = [str(d) for d in (data if isinstance(data, list) else [data])]
+    return report
+
+
+def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
+    """DDM per sequence, horizon and task: [B, N_f, 3]."""
+    b, n_f = target["segmentation"].shape[:2]
+    out = torch.empty(b, n_f, len(TASKS))
+    for i in range(b):
+        for j in range(n_f):
+            for k, task in enumerate(TASKS):
+                valid = target[f"{task}_valid"][i, j : j + 1]
+                if not valid.any():
+                    out[i, j, k] = float("nan")
+                    continue
+                out[i, j, k] = diversity_distance(samples[task][:, i, j : j + 1], target[task][i, j : j + 1],
+                                                  DDM_DISTANCES[task], valid=valid)
+    return out
+
+
+def _nanmean(values: list[float]) -> float:
+    finite = [v for v in values if not math.isnan(v)]
+    return sum(finite) / len(finite) if finite else float("nan")
+
+
+def _m_perception(model: dict[str, float], baseline: dict[str, float]) -> float:
+    if any(math.isnan(v) for v in (*model.values(), *baseline.values())) or min(baseline.values()) <= 0:
+        return float("nan")  # e.g. a perfect baseline (no motion at all): no relative change defined
+    return m_perception(model, baseline)
+
+
+def _check_batch(batch: TensorDictBase, config) -> None:
+    s = batch.get(keys.PIXELS).shape[1] if batch.get(keys.PIXELS).ndim == 5 else 0
+    if batch.batch_dims != 1 or s < config.data.sequence_length:
+        raise ValueError(
+            f"Evaluation batches must be [B] with entries [B, S >= {config.data.sequence_length}, ...] "
+            f"(T + N_f of the checkpoint's config), got batch {tuple(batch.batch_size)} and pixels "
+            f"{tuple(batch.get(keys.PIXELS).shape)}."
+        )
+
+
+_LABELS = {"repeat_frame": "Repeat frame", "sample": "Ours (sample)", "mean_latent": "Ours (mean latent)"}
+
+
+def _method_label(name: str) -> str:
+    if name.startswith("best_of_"):
+        return f"Ours (best of {name.removeprefix('best_of_')})"
+    return _LABELS.get(name, name)
+
+
+def _fmt(value: float | None, spec: str = ".3f") -> str:
+    return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
+
+
+def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
+    """The report as Markdown: Tables 1, 2 and 4 (means over horizons, then one row per horizon)."""
+    rate = report["frame_rate"]
+    kind = "probabilistic" if report["probabilistic"] else "deterministic"
+    lines = [
+        f"# Evaluation: {report.get('checkpoint', report['config'])}",
+        "",
+        f"Config `{report['config']}`, temporal model `{report['temporal_model']}` ({kind}); "
+        f"{report['sequences']} held-out sequences, {report['num_samples']} latent samples each, "
+        f"horizons 1..{len(report['horizons'])} ({1 / rate:.1f} s .. {len(report['horizons']) / rate:.1f} s)."
+        + (f" Present-distribution entropy {report['present_entropy']['mean']:.2f} ± "
+           f"{report['present_entropy']['std']:.2f} nats." if report.get("present_entropy") else ""),
+        "",
+        "## Table 1: future prediction (mean over the future frames)",
+        "",
+        "| Method | M_perception (↑) | Depth SILog (↓) | Flow EPE px (↓) | Seg. mIoU (↑) |",
+        "|---|---:|---:|---:|---:|",
+    ]
+    perception = report["perception"]
+    for name in report["methods"]:
+        m = perception[name]["mean"]
+        lines.append(f"| {_method_label(name)} | {_fmt(m['m_perception'], '.1f')}% | {_fmt(m['depth'])} | "
+                     f"{_fmt(m['flow'])} | {_fmt(m['segmentation'])} |")
+    div = report["diversity"]
+    lines += ["", f"## Table 2: diversity distance metric (↓), {report['num_samples']} samples", "",
+              "| Horizon | Depth | Flow | Seg. |", "|---|---:|---:|---:|",
+              f"| mean | {_fmt(div['mean']['depth'])} | {_fmt(div['mean']['flow'])} | "
+              f"{_fmt(div['mean']['segmentation'])} |"]
+    if per_horizon:
+        for j, h in enumerate(report["horizons"]):
+            lines.append(f"| {h} ({h / rate:.1f} s) | {_fmt(div['depth'][j])} | {_fmt(div['flow'][j])} | "
+                         f"{_fmt(div['segmentation'][j])} |")
+    control = report["control"]
+    lines += ["", "## Table 4: control, MAE balanced by steering bins (↓)", "",
+              "| Step | Steering (rad) | Speed (m/s) |", "|---|---:|---:|"]
+    for i, (steer, speed) in enumerate(zip(control["steering"], control["speed"])):
+        step = "present" if i == 0 else f"+{i} ({i / rate:.1f} s, extrapolated)"
+        lines.append(f"| {step} | {_fmt(steer)} | {_fmt(speed)} |")
+    if per_horizon:
+        lines += ["", "## Table 1 per horizon", "",
+                  "| Horizon | Method | M_perception (↑) | Depth SILog (↓) | Flow EPE px (↓) | Seg. mIoU (↑) |",
+                  "|---|---|---:|---:|---:|---:|"]
+        for j, h in enumerate(report["horizons"]):
+            for name in report["methods"]:
+                p = perception[name]
+                lines.append(f"| {h} ({h / rate:.1f} s) | {_method_label(name)} | "
+                             f"{_fmt(p['m_perception'][j], '.1f')}% | {_fmt(p['depth'][j])} | "
+                             f"{_fmt(p['flow'][j])} | {_fmt(p['segmentation'][j])} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(report: dict, out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``eval.json`` and ``eval.md`` to ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    json_path, md_path = out_dir / "eval.json", out_dir / "eval.md"
+    json_path.write_text(json.dumps(report, indent=2, allow_nan=True))
+    md_path.write_text(format_markdown(report))
+    return md_path, json_path

@@ -1,0 +1,92 @@
+"""Perception pre-training on single frames (paper section 4.1), then the semantic branch is frozen.
+
+The paper pre-trains its scene-understanding encoder on image datasets to predict segmentation and
+depth, then uses it frozen. Here the semantic branch of :class:`~pfp_rl.models.perception.
+PerceptionEncoder` learns the same two tasks on the individual frames of our expert sequences, with
+throw-away :class:`~pfp_rl.models.perception.SingleFrameHeads`, the top-k cross-entropy and the
+scale-invariant depth loss of the full model.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+
+from pfp_rl import keys
+from pfp_rl.config import PFPConfig
+from pfp_rl.loss_terms import scale_invariant_depth_loss, top_k_cross_entropy
+from pfp_rl.model import PFPModel
+from pfp_rl.models.perception import SingleFrameHeads
+
+__all__ = ["pretrain_perception"]
+
+
+def pretrain_perception(
+    model: PFPModel,
+    sample: Callable[[], TensorDictBase],
+    *,
+    steps: int,
+    lr: float = 3e-4,
+    grad_clip: float = 5.0,
+    device: torch.device | str = "cpu",
+    callback: Callable[[int, dict[str, float]], None] | None = None,
+    freeze: bool = True,
+    frames_per_sequence: int = 2,
+) -> dict[str, float]:
+    """Train the perception encoder's semantic branch on single frames, then freeze it.
+
+    Args:
+        model: the full model; only ``model.parts["perception"].semantic`` is trained.
+        sample: returns a batch ``[B]`` with ``"pixels"`` [B, S, 3, H, W] and the segmentation and
+            depth labels [B, S, ...]; every frame is used as an independent image.
+        steps: optimisation steps (Adam).
+        callback: called as ``callback(step, losses)`` after each step (progress, logging).
+        freeze: freeze the branch at the end (:meth:`PerceptionEncoder.freeze_semantic`).
+        frames_per_sequence: random frames taken from each sampled sequence (consecutive frames
+            are nearly identical, so more would cost time and add little).
+
+    Returns:
+        The last step's losses, ``{"pretrain_segmentation": ..., "pretrain_depth": ...}``.
+    """
+    config: PFPConfig = model.config
+    encoder = model.parts["perception"]
+    heads = SingleFrameHeads(
+        encoder.semantic_channels, num_classes=config.data.num_classes, channels=tuple(config.decoder.channels),
+        output_size=tuple(config.data.image_size),
+    ).to(device)
+    params = list(encoder.semantic.parameters()) + list(heads.parameters())
+    optimizer = torch.optim.Adam(params, lr=lr)
+    encoder.train()
+    heads.train()
+    losses: dict[str, float] = {}
+    for step in range(1, steps + 1):
+        batch = sample()
+        b, s = batch.get(keys.PIXELS).shape[:2]
+        pick = torch.rand(b, s).argsort(-1)[:, : min(frames_per_sequence, s)]  # distinct frames per row
+        rows = torch.arange(b)[:, None]
+
+        def frames_of(key):
+            return batch.get(key)[rows, pick].flatten(0, 1).to(device)
+
+        frames, segmentation = frames_of(keys.PIXELS), frames_of(keys.SEGMENTATION)
+        depth, depth_valid = frames_of(keys.DEPTH), frames_of(keys.DEPTH_VALID)
+        logits, pred_depth = heads(encoder.encode_frames(frames))
+        seg_loss = top_k_cross_entropy(logits, segmentation, k_ratio=config.loss.top_k_ratio).mean()
+        depth_loss = scale_invariant_depth_loss(pred_depth, depth, depth_valid).mean()
+        total = seg_loss + depth_loss
+        if not torch.isfinite(total):
+            raise FloatingPointError(
+                f"Perception pre-training loss became {float(total)} at step {step} (segmentation "
+                f"{float(seg_loss)}, depth {float(depth_loss)}); lower the learning rate or check the labels."
+            )
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+        optimizer.step()
+        losses = {"pretrain_segmentation": seg_loss.item(), "pretrain_depth": depth_loss.item()}
+        if callback is not None:
+            callback(step, losses)
+    if freeze:
+        encoder.freeze_semantic()
+    return losses

@@ -1,0 +1,153 @@
+"""Batch sources over one or more expert datasets, checked against a model config.
+
+Training and evaluation read datasets written by :func:`pfp_rl.data.collect_expert_data` (one
+scenario per folder). :func:`open_datasets` loads them and checks resolution, label classes,
+commands and episode length against the config. :class:`MixedSequenceSource` draws
+``[B]`` batches of ``S = T + N_f``-frame windows from all of them (each row from one dataset, chosen
+in proportion to its number of windows, then the window by the paper's steering/speed balancing),
+and :func:`fixed_batches` draws a reproducible held-out set for evaluation.
+
+Every draw reseeds the window samplers from torch's global RNG, which the trainer reseeds per
+step: batches depend only on ``(seed, rank, step)``, so a resumed run sees the same data.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import torch
+from tensordict import TensorDictBase
+
+from pfp_rl.config import PFPConfig
+from pfp_rl.sampling import SequenceWindowSampler
+
+__all__ = ["Dataset", "open_datasets", "check_dataset", "MixedSequenceSource", "fixed_batches"]
+
+Paths = str | os.PathLike | Sequence[str | os.PathLike]
+
+
+@dataclass
+class Dataset:
+    """One loaded dataset: its folder, manifest and torchrl storage."""
+
+    path: Path
+    manifest: dict
+    storage: object
+
+
+def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset") -> None:
+    """Raise a ValueError saying what to change when a dataset cannot train or test ``config``."""
+    data = config.data
+    size = tuple(manifest.get("image_size", ()))
+    if size != tuple(data.image_size):
+        raise ValueError(
+            f"{path} was collected at {size[0]}x{size[1]} pixels but the config ({config.name!r}) expects "
+            f"{data.image_size[0]}x{data.image_size[1]}. Collect with `pfp-rl collect --resolution "
+            f"{data.image_size[0]}x{data.image_size[1]}` or use a preset of that resolution."
+            if len(size) == 2 else f"{path}'s manifest has no valid image_size ({size!r}); re-collect it.")
+    classes = manifest.get("classes", [])
+    if len(classes) != data.num_classes:
+        raise ValueError(
+            f"{path} has {len(classes)} segmentation classes {classes} but the config expects "
+            f"data.num_classes={data.num_classes}; set num_classes={len(classes)} or re-collect the data."
+        )
+    commands = manifest.get("commands", [])
+    if len(commands) > data.num_commands:
+        raise ValueError(
+            f"{path} uses {len(commands)} commands {commands} but the config's control head has "
+            f"data.num_commands={data.num_commands} branches; set num_commands={len(commands)}."
+        )
+    if manifest.get("frames", 0) == 0:
+        raise ValueError(f"{path} holds no frames; collect some episodes first (`pfp-rl collect`).")
+    longest = max(manifest.get("episode_lengths") or [0])
+    if longest < data.sequence_length:
+        raise ValueError(
+            f"The longest episode in {path} has {longest} frames, but the config needs sequences of "
+            f"S = past_frames + future_frames = {data.past_frames} + {data.future_frames} = "
+            f"{data.sequence_length} frames; collect longer episodes (--duration) or shorten the horizon."
+        )
+
+
+def open_datasets(paths: Paths, config: PFPConfig) -> list[Dataset]:
+    """Load and check each dataset folder (one path or several)."""
+    from pfp_rl.data import load_expert_data
+
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    if not paths:
+        raise ValueError("No dataset given; pass at least one folder written by `pfp-rl collect`.")
+    datasets = []
+    for path in map(Path, paths):
+        buffer, manifest = load_expert_data(path)
+        check_dataset(manifest, config, path=str(path))
+        datasets.append(Dataset(path, manifest, buffer.storage))
+    return datasets
+
+
+class MixedSequenceSource:
+    """Draws batches ``[B]`` of windows ``[B, S, ...]`` from several datasets; call it for a batch.
+
+    Args:
+        datasets: from :func:`open_datasets`.
+        sequence_length: S.
+        batch_size: B.
+        present_index: T - 1, whose steering and speed decide the balancing weight.
+        balanced: the paper's steering / speed balancing (section 4.1).
+    """
+
+    def __init__(self, datasets: list[Dataset], *, sequence_length: int, batch_size: int, present_index: int,
+                 balanced: bool = True) -> None:
+        self.datasets = datasets
+        self.sequence_length, self.batch_size = sequence_length, batch_size
+        self.samplers = [SequenceWindowSampler(sequence_length, present_index=present_index, balanced=balanced)
+                         for _ in datasets]
+        counts = []
+        for dataset, sampler in zip(datasets, self.samplers):
+            try:
+                counts.append(len(sampler.windows(dataset.storage)[0]))
+            except ValueError:  # no episode long enough in this one; another may have some
+                counts.append(0)
+        if sum(counts) == 0:
+            raise ValueError(
+                f"No episode in {[str(d.path) for d in datasets]} has {sequence_length} consecutive frames; "
+                f"collect longer episodes or use a config with fewer past/future frames."
+            )
+        self.weights = torch.tensor(counts, dtype=torch.float64)
+
+    def __call__(self) -> TensorDictBase:
+        s = self.sequence_length
+        which = torch.multinomial(self.weights, self.batch_size, replacement=True)
+        parts = []
+        for d, (dataset, sampler) in enumerate(zip(self.datasets, self.samplers)):
+            n = int((which == d).sum())
+            if n == 0:
+                continue
+            sampler.generator.manual_seed(int(torch.randint(0, 2**62, ())))
+            index, _ = sampler.sample(dataset.storage, n * s)
+            parts.append(dataset.storage.get(index).reshape(n, s))
+        batch = torch.cat(parts) if len(parts) > 1 else parts[0]
+        batch.batch_size = torch.Size([self.batch_size])
+        return batch.clone()
+
+
+def fixed_batches(paths: Paths | list[Dataset], config: PFPConfig, *, sequences: int, batch_size: int,
+                  seed: int = 1234, balanced: bool = False) -> list[TensorDictBase]:
+    """A reproducible list of ``ceil(sequences / batch_size)`` evaluation batches (uniform windows)."""
+    datasets = paths if isinstance(paths, list) and paths and isinstance(paths[0], Dataset) else \
+        open_datasets(paths, config)  # type: ignore[arg-type]
+    source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length, batch_size=batch_size,
+                                 present_index=config.data.present_index, balanced=balanced)
+    state = torch.get_rng_state()
+    torch.manual_seed(seed)
+    try:
+        batches = []
+        remaining = sequences
+        while remaining > 0:
+            batch = source()
+            batches.append(batch[: min(remaining, batch_size)])
+            remaining -= batch_size
+    finally:
+        torch.set_rng_state(state)
+    return batches

@@ -1,0 +1,112 @@
+"""Checkpoints: round trip, atomic writes, and clear errors for missing, truncated or foreign files."""
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from pfp_rl.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    load_model,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
+from pfp_rl.config import PFPConfig
+from pfp_rl.model import build_model
+from pfp_rl.synthetic import random_batch
+
+
+@pytest.fixture
+def debug_model():
+    torch.manual_seed(0)
+    return build_model("debug")
+
+
+def test_round_trip_keeps_weights_optimizer_step_and_config(tmp_path, debug_model):
+    optimizer = torch.optim.Adam(debug_model.parameters(), lr=1e-3)
+    debug_model(random_batch(debug_model.config, 2))["prediction", "depth"].mean().backward()
+    optimizer.step()
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model, optimizer=optimizer, step=7,
+                           extra={"perception_frozen": False})
+    payload = load_checkpoint(path)
+    assert payload["step"] == 7
+    assert PFPConfig.from_dict(payload["config"]) == debug_model.config
+    assert payload["optimizer"]["state"]  # Adam moments were stored
+    model = load_model(path)
+    assert not model.training
+    for (name, a), b in zip(debug_model.state_dict().items(), model.state_dict().values()):
+        assert torch.equal(a, b), name
+
+
+def test_load_model_gives_the_same_predictions(tmp_path, debug_model):
+    debug_model.eval()
+    save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    model = load_model(tmp_path / "ckpt.pt", device="cpu")
+    batch = random_batch(debug_model.config, 2)
+    batch["latent"] = torch.zeros(2, debug_model.config.distribution.latent_dim)
+    a = debug_model(batch.clone())["prediction", "segmentation"]
+    b = model(batch.clone())["prediction", "segmentation"]
+    assert torch.equal(a, b)
+
+
+def test_rng_state_round_trip():
+    state = rng_state()
+    expected = (torch.rand(3), np.random.rand(3), random.random())
+    torch.rand(5), np.random.rand(5), random.random()
+    set_rng_state(state)
+    assert torch.equal(torch.rand(3), expected[0])
+    assert np.array_equal(np.random.rand(3), expected[1])
+    assert random.random() == expected[2]
+
+
+def test_crash_mid_write_keeps_the_previous_checkpoint(tmp_path, debug_model, monkeypatch):
+    path = save_checkpoint(tmp_path / "latest.pt", model=debug_model, step=1)
+
+    def broken_save(obj, f, *args, **kwargs):
+        f.write(b"half a checkpoint")
+        raise KeyboardInterrupt("killed mid-write")
+
+    monkeypatch.setattr(torch, "save", broken_save)
+    with pytest.raises(KeyboardInterrupt):
+        save_checkpoint(path, model=debug_model, step=2)
+    monkeypatch.undo()
+    assert load_checkpoint(path)["step"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["latest.pt"]  # no temporary file left behind
+
+
+def test_truncated_checkpoint_is_a_clear_error(tmp_path, debug_model):
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_model(path)
+
+
+def test_missing_and_foreign_files(tmp_path):
+    with pytest.raises(CheckpointError, match="No checkpoint at"):
+        load_checkpoint(tmp_path / "nope.pt")
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a pfp_rl checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_checkpoint_from_another_config(tmp_path, debug_model):
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    other = debug_model.config.replace(dynamics={"model": "convgru"})
+    with pytest.raises(CheckpointError, match="dynamics.model: checkpoint 'temporal_block' vs requested 'convgru'"):
+        load_model(path, config=other)
+    # Only the training settings differ: fine.
+    load_model(path, config=debug_model.config.replace(train={"lr": 1.0}))
+
+
+def test_weights_that_do_not_fit(tmp_path, debug_model):
+    payload_path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    payload = torch.load(payload_path, weights_only=True)
+    payload["model"].pop(next(iter(payload["model"])))
+    torch.save(payload, payload_path)
+    with pytest.raises(CheckpointError, match="do not fit this model"):
+        load_model(payload_path)

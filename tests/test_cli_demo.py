@@ -1,0 +1,99 @@
+"""The train / eval / visualize / demo commands, end to end on the debug preset, and their errors."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pfp_rl.cli import build_parser
+from pfp_rl.cli.train import parse_overrides
+from pfp_rl.config import PFPConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _cli(*args: str, timeout: float = 170) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"}
+    return subprocess.run([sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", *args],
+                          env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def test_commands_are_registered():
+    parser = build_parser()
+    for command in ("train", "eval", "visualize", "demo"):
+        args = {"train": ["--data", "d", "--out", "o"], "eval": ["--checkpoint", "c", "--data", "d"],
+                "visualize": ["--checkpoint", "c", "--data", "d"], "demo": []}[command]
+        assert callable(parser.parse_args([command, *args]).func)
+
+
+def test_config_overrides():
+    cfg = parse_overrides(PFPConfig.preset("debug"), ["dynamics.model=static", "distribution.probabilistic=false",
+                                                       "dynamics.channels=[8, 8]"])
+    assert cfg.dynamics.model == "static" and not cfg.distribution.probabilistic and cfg.dynamics.channels == (8, 8)
+    with pytest.raises(ValueError, match="Unknown field 'modle'"):
+        parse_overrides(cfg, ["dynamics.modle=static"])
+    with pytest.raises(ValueError, match="PART.FIELD=VALUE"):
+        parse_overrides(cfg, ["static"])
+
+
+@pytest.fixture(scope="module")
+def quick_demo(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demo")
+    proc = _cli("demo", "--quick", "--out", str(out), "--no-progress")
+    return out, proc
+
+
+@pytest.mark.slow
+def test_quick_demo_runs_end_to_end(quick_demo):
+    out, proc = quick_demo
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads((out / "demo_summary.json").read_text())
+    for key in ("checkpoint", "eval_markdown", "eval_json"):
+        assert Path(summary[key]).exists(), key
+    assert Path(summary["pictures"][0]).exists() and Path(summary["pictures"][0]).with_suffix(".gif").exists()
+    assert "Repeat frame" in Path(summary["eval_markdown"]).read_text()
+    assert "pictures:" in proc.stdout and "tables:" in proc.stdout and "checkpoint:" in proc.stdout
+
+
+@pytest.mark.slow
+def test_eval_and_visualize_commands(quick_demo, tmp_path):
+    out, proc = quick_demo
+    assert proc.returncode == 0
+    ckpt, data = out / "run" / "checkpoints" / "latest.pt", out / "data" / "test_intersection"
+    ev = _cli("eval", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "2", "--samples", "2",
+              "--out", str(tmp_path / "eval"), "--device", "cpu")
+    assert ev.returncode == 0, ev.stderr[-3000:]
+    assert "Table 1" in ev.stdout and (tmp_path / "eval" / "eval.json").exists()
+    vis = _cli("visualize", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "1", "--samples", "2",
+               "--out", str(tmp_path / "pictures"), "--no-gif", "--device", "cpu")
+    assert vis.returncode == 0, vis.stderr[-3000:]
+    assert (tmp_path / "pictures" / "sequence_0.png").exists()
+
+
+@pytest.mark.slow
+def test_train_command_resumes_the_demo_run(quick_demo):
+    out, proc = quick_demo
+    assert proc.returncode == 0
+    tr = _cli("train", "--data", str(out / "data" / "intersection"), "--preset", "debug", "--out", str(out / "run"),
+              "--steps", "6", "--batch-size", "2", "--pretrain-steps", "2", "--resume", "--no-progress",
+              "--device", "cpu")
+    assert tr.returncode == 0, tr.stderr[-3000:]
+    assert "trained 6 steps" in tr.stdout
+
+
+@pytest.mark.slow
+def test_bad_input_gives_clear_errors(quick_demo, tmp_path):
+    out, _ = quick_demo
+    data = out / "data" / "intersection"
+    wrong = _cli("train", "--data", str(data), "--preset", "cpu", "--out", str(tmp_path / "run"), "--no-progress")
+    assert wrong.returncode == 2 and "collected at 32x32 pixels but the config ('cpu') expects 64x64" in wrong.stderr
+    missing = _cli("train", "--data", str(tmp_path / "nothing"), "--preset", "debug", "--out", str(tmp_path / "r"))
+    assert missing.returncode == 2 and "No expert dataset" in missing.stderr
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes((out / "run" / "checkpoints" / "latest.pt").read_bytes()[:2000])
+    ev = _cli("eval", "--checkpoint", str(broken), "--data", str(data))
+    assert ev.returncode == 2 and "truncated or corrupt" in ev.stderr

@@ -1,0 +1,95 @@
+"""Evaluation tables: the Repeat-frame baseline, sample / mean / best-of-N variants, any config."""
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from pfp_rl import keys
+from pfp_rl.config import PFPConfig
+from pfp_rl.evaluate import evaluate, format_markdown, repeat_frame, write_report
+from pfp_rl.model import build_model
+from pfp_rl.synthetic import random_batch
+
+CFG = PFPConfig.preset("debug")
+
+
+def _batches(n=2, b=2):
+    return [random_batch(CFG, b, seed=s) for s in range(n)]
+
+
+def test_repeat_frame_repeats_the_present_labels():
+    batch = random_batch(CFG, 2)
+    t, n_f = CFG.data.present_index, CFG.data.future_frames
+    rep = repeat_frame(batch, present_index=t, future_frames=n_f)
+    assert rep["segmentation"].shape == (2, n_f, *CFG.data.image_size)
+    assert rep["flow"].shape == (2, n_f, 2, *CFG.data.image_size)
+    for i in range(n_f):
+        assert torch.equal(rep["segmentation"][:, i], batch[keys.SEGMENTATION][:, t])
+        assert torch.equal(rep["flow"][:, i], batch[keys.FLOW][:, t])
+        valid = batch[keys.DEPTH_VALID][:, t]
+        assert torch.equal(rep["depth"][:, i][valid], batch[keys.DEPTH][:, t][valid])
+    assert (rep["depth"] > 0).all()
+
+
+def test_repeat_frame_is_perfect_on_a_still_scene():
+    batch = random_batch(CFG, 2)
+    for key in (keys.SEGMENTATION, keys.DEPTH, keys.FLOW):
+        value = batch[key]
+        batch[key] = value[:, :1].expand_as(value).clone()
+    batch[keys.DEPTH_VALID] = torch.ones_like(batch[keys.DEPTH_VALID])
+    report = evaluate(build_model(CFG), [batch], num_samples=2)
+    base = report["perception"]["repeat_frame"]["mean"]
+    assert base["segmentation"] == pytest.approx(1.0)
+    assert base["depth"] == pytest.approx(0.0, abs=1e-3) and base["flow"] == pytest.approx(0.0)
+    assert math.isnan(base["m_perception"])  # a perfect baseline leaves no relative change defined
+
+
+def test_report_has_every_table_per_horizon():
+    torch.manual_seed(0)
+    report = evaluate(build_model(CFG), _batches(), num_samples=3)
+    n_f = CFG.data.future_frames
+    assert report["sequences"] == 4 and report["horizons"] == list(range(1, n_f + 1))
+    assert report["methods"] == ["repeat_frame", "sample", "mean_latent", "best_of_3"]
+    for scores in report["perception"].values():
+        for task in ("segmentation", "depth", "flow", "m_perception"):
+            assert len(scores[task]) == n_f
+    assert report["perception"]["repeat_frame"]["m_perception"] == [0.0] * n_f
+    assert all(len(report["diversity"][t]) == n_f for t in ("segmentation", "depth", "flow"))
+    assert len(report["control"]["speed"]) == CFG.data.control_horizon
+    assert report["present_entropy"]["mean"] > 0
+    # Best of N picks, per sequence, the sample closest over the future: never worse than sample 1.
+    best, first = report["perception"]["best_of_3"]["mean"], report["perception"]["sample"]["mean"]
+    assert best["depth"] <= first["depth"] + 1e-6 and best["flow"] <= first["flow"] + 1e-6
+
+
+@pytest.mark.parametrize("change", [{"distribution": {"probabilistic": False}}, {"dynamics": {"model": "static"}}])
+def test_any_config_evaluates(change):
+    cfg = CFG.replace(**change)
+    report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)
+    if not cfg.distribution.probabilistic:
+        assert report["present_entropy"] is None
+        mean, sample = report["perception"]["mean_latent"]["mean"], report["perception"]["sample"]["mean"]
+        assert mean == sample  # no latent: every variant is the same prediction
+
+
+def test_markdown_and_json_are_written(tmp_path):
+    report = evaluate(build_model(CFG), _batches(1), num_samples=2)
+    md, js = write_report(report, tmp_path / "eval")
+    text = md.read_text()
+    for heading in ("Table 1", "Table 2", "Table 4", "Repeat frame", "Ours (mean latent)", "Ours (best of 2)"):
+        assert heading in text
+    assert json.loads(js.read_text())["num_samples"] == 2
+    assert "per horizon" not in format_markdown(report, per_horizon=False)
+
+
+def test_bad_input_is_a_clear_error():
+    model = build_model(CFG)
+    with pytest.raises(ValueError, match="num_samples must be >= 2"):
+        evaluate(model, _batches(1), num_samples=1)
+    with pytest.raises(ValueError, match="S >= 7"):
+        evaluate(model, [random_batch(CFG, 2, frames=5)], num_samples=2)
+    with pytest.raises(ValueError, match="got no batches"):
+        evaluate(model, [], num_samples=2)

@@ -1,0 +1,181 @@
+"""Training loop: outputs, exact resume, NaN guard, pre-training, data checks, and 2-rank DDP on CPU."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from pfp_rl.checkpoint import CheckpointError, load_checkpoint, load_model
+from pfp_rl.config import PFPConfig
+from pfp_rl.distributed import weights_digest
+from pfp_rl.model import build_model
+from pfp_rl.sources import check_dataset
+from pfp_rl.synthetic import random_batch
+from pfp_rl.train import TrainingDiverged, sample_diversity, train
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _config(**train) -> PFPConfig:
+    return PFPConfig.preset("debug").replace(train={"steps": 4, "checkpoint_every": 2, "eval_every": 4, **train})
+
+
+def _sampler(config: PFPConfig):
+    """Synthetic batches drawn from torch's global RNG, as the real sampler's are."""
+    def sample():
+        return random_batch(config, config.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
+    return sample
+
+
+def _train(config, out, **kw):
+    return train(config, sample=_sampler(config), out=out, progress=False, device="cpu", tensorboard=False, **kw)
+
+
+def test_train_writes_checkpoint_logs_and_summary(tmp_path):
+    cfg = _config()
+    result = _train(cfg, tmp_path / "run")
+    assert result.step == 4 and result.stopped == "steps"
+    payload = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    assert payload["step"] == 4 and payload["optimizer"] is not None and payload["rng"] is not None
+    scalars = tmp_path / "run" / "logs" / "scalars"
+    for name in ("train/loss", "train/loss_kl", "train/present_sigma", "eval/sample_diversity", "eval/present_sigma"):
+        assert (scalars / f"{name}.csv").exists(), name
+    rows = (scalars / "train" / "loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
+    summary = json.loads((tmp_path / "run" / "train_summary.json").read_text())
+    assert summary["step"] == 4 and set(summary["losses"]) >= {"loss_segmentation", "loss_kl", "present_sigma"}
+    assert all(torch.isfinite(p).all() for p in load_model(result.checkpoint).parameters())
+
+
+def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
+    cfg = _config(pretrain_steps=1)
+    full = _train(cfg, tmp_path / "full")
+    _train(cfg.replace(train={"steps": 2}), tmp_path / "split")
+    resumed = _train(cfg, tmp_path / "split", resume=True)
+    assert resumed.step == 4
+    assert resumed.rank_digests == full.rank_digests
+    a, b = (load_model(tmp_path / d / "checkpoints" / "latest.pt") for d in ("full", "split"))
+    assert weights_digest(a) == weights_digest(b)
+    assert not any(p.requires_grad for p in a.parts["perception"].semantic.parameters())  # frozen after pre-training
+
+
+def test_an_existing_run_needs_resume_and_a_matching_config(tmp_path):
+    cfg = _config(steps=2)
+    _train(cfg, tmp_path / "run")
+    with pytest.raises(CheckpointError, match="pass --resume"):
+        _train(cfg, tmp_path / "run")
+    with pytest.raises(CheckpointError, match="another model config"):
+        _train(cfg.replace(dynamics={"model": "static"}), tmp_path / "run", resume=True)
+    with pytest.raises(CheckpointError, match="No checkpoint"):
+        _train(cfg, tmp_path / "fresh", resume=True)
+
+
+def test_resume_from_a_truncated_checkpoint_is_a_clear_error(tmp_path):
+    cfg = _config(steps=2)
+    result = _train(cfg, tmp_path / "run")
+    path = Path(result.checkpoint)
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        _train(cfg.replace(train={"steps": 4}), tmp_path / "run", resume=True)
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    import pfp_rl.train as train_module
+
+    original = train_module.PFPLoss.from_config
+    calls = {"n": 0}
+
+    def poisoned(model, config):
+        loss = original(model, config)
+        forward = loss.forward
+
+        def nan_after_two(td):
+            out = forward(td)
+            calls["n"] += 1
+            if calls["n"] == 3:  # the third training step
+                out["loss_depth"] = out["loss_depth"] * float("nan")
+            return out
+
+        loss.forward = nan_after_two
+        return loss
+
+    monkeypatch.setattr(train_module.PFPLoss, "from_config", staticmethod(poisoned))
+    cfg = _config(eval_every=100)
+    with pytest.raises(TrainingDiverged, match="non-finite at step 3.*loss_depth=nan.*last good checkpoint"):
+        _train(cfg, tmp_path / "run")
+    payload = load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")
+    assert payload["step"] == 2
+    assert all(torch.isfinite(v).all() for v in payload["model"].values() if v.is_floating_point())
+
+
+def test_time_budget_stops_with_a_checkpoint(tmp_path):
+    result = _train(_config(steps=1000), tmp_path / "run", time_budget_s=0.0)
+    assert result.stopped == "time_budget" and result.step == 0
+    assert load_checkpoint(result.checkpoint)["step"] == 0
+
+
+def test_sample_diversity_and_sigma_are_reported():
+    cfg = PFPConfig.preset("debug")
+    model = build_model(cfg).eval()
+    with torch.no_grad():
+        d = sample_diversity(model, random_batch(cfg, 2), samples=3)
+    assert 0.0 <= d["sample_diversity"] <= 1.0 and d["present_sigma"] > 0 and "present_entropy" in d
+    deterministic = build_model(cfg.replace(distribution={"probabilistic": False})).eval()
+    with torch.no_grad():
+        assert sample_diversity(deterministic, random_batch(cfg, 2), samples=3)["sample_diversity"] == 0.0
+
+
+_MANIFEST = {"image_size": [32, 32], "classes": ["a"] * 6, "commands": ["s", "l", "r", "u"], "frames": 40,
+             "episode_lengths": [20, 20]}
+
+
+@pytest.mark.parametrize("change, match", [
+    ({"image_size": [64, 64]}, "collected at 64x64 pixels but the config .* expects 32x32"),
+    ({"classes": ["a"] * 5}, "5 segmentation classes .*num_classes=6"),
+    ({"commands": ["c"] * 6}, "6 commands .*num_commands=4"),
+    ({"episode_lengths": [5, 6]}, "longest episode .* 6 frames, .* S = past_frames \\+ future_frames = 3 \\+ 4 = 7"),
+    ({"frames": 0}, "holds no frames"),
+])
+def test_incompatible_data_is_a_clear_error(change, match):
+    with pytest.raises(ValueError, match=match):
+        check_dataset({**_MANIFEST, **change}, PFPConfig.preset("debug"), path="data/x")
+    check_dataset(_MANIFEST, PFPConfig.preset("debug"))
+
+
+def test_missing_data_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="No expert dataset"):
+        train(_config(), data=[tmp_path / "missing"], out=tmp_path / "run", progress=False, device="cpu")
+
+
+_WORKER = """
+import sys, torch
+from pfp_rl.config import PFPConfig
+from pfp_rl.synthetic import random_batch
+from pfp_rl.train import train
+cfg = PFPConfig.preset("debug").replace(train={"steps": 3, "checkpoint_every": 2, "eval_every": 3})
+def sample():
+    return random_batch(cfg, cfg.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
+train(cfg, sample=sample, out=sys.argv[1], progress=False, device="cpu", tensorboard=False)
+"""
+
+
+@pytest.mark.slow
+def test_two_ranks_under_torchrun_end_with_identical_weights(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(textwrap.dedent(_WORKER))
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(REPO)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", str(script),
+         str(tmp_path / "run")], env=env, capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads((tmp_path / "run" / "train_summary.json").read_text())
+    assert summary["step"] == 3
+    assert len(summary["rank_digests"]) == 2 and len(set(summary["rank_digests"])) == 1
+    assert load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["extra"]["world_size"] == 2
