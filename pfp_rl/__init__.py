@@ -1,7 +1,52 @@
-"""pfp_rl: probabilistic future prediction for driving (Hu et al., ECCV 2020) in TorchRL."""
+"""pfp_rl: probabilistic future prediction for driving (Hu et al., ECCV 2020) in TorchRL.
+
+The public API is listed in ``__all__``; names are imported on first use, so ``import pfp_rl``
+stays light (highway-env and matplotlib load only when a name that needs them is used).
+"""
 from __future__ import annotations
 
-from pfp_rl.config import PFPConfig
+import importlib
+from typing import Any
 
-__all__ = ["PFPConfig"]
 __version__ = "0.1.0"
+
+_EXPORTS: dict[str, str] = {
+    # configuration and network
+    "PFPConfig": "pfp_rl.config",
+    "build_model": "pfp_rl.model",
+    "PFPModel": "pfp_rl.model",
+    # losses and metrics
+    "PFPLoss": "pfp_rl.losses",
+    "ConditionalImitationLoss": "pfp_rl.losses",
+    "metrics": "pfp_rl.metrics",
+    # driving world and data
+    "make_highway_env": "pfp_rl.envs.highway",
+    "collect_expert_data": "pfp_rl.data",
+    "load_expert_data": "pfp_rl.data",
+    "SequenceSampler": "pfp_rl.sampling",
+    # imagination, planning and driving
+    "PFPWorldModelEnv": "pfp_rl.envs.world_model",
+    "SceneReward": "pfp_rl.envs.world_model",
+    "ImitationPolicy": "pfp_rl.policies",
+    "PlanningPolicy": "pfp_rl.policies",
+    # training, evaluation, pictures
+    "train": "pfp_rl.train",
+    "load_model": "pfp_rl.checkpoint",
+    "evaluate_checkpoint": "pfp_rl.evaluate",
+    "visualize": "pfp_rl.visualize",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'pfp_rl' has no attribute {name!r}; public names: {__all__}")
+    module = importlib.import_module(_EXPORTS[name])
+    value = module if name == "metrics" else getattr(module, name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -325,9 +325,11 @@ class PFPConfig:
     @staticmethod
     def preset(name: str) -> PFPConfig:
         """The ``debug`` (tiny, tests), ``cpu`` (2 CPU cores, 64x64) or ``paper`` config."""
-        if name not in _PRESET_FACTORIES:
+        from pfp_rl.presets import PRESET_FACTORIES
+
+        if name not in PRESET_FACTORIES:
             raise ValueError(f"Unknown preset {name!r}; expected one of {PRESETS}.")
-        return _PRESET_FACTORIES[name]()
+        return PRESET_FACTORIES[name]()
 
     def replace(self, **parts: dict[str, Any] | Any) -> PFPConfig:
         """A copy with some fields changed: ``cfg.replace(dynamics={"model": "s3d"})``."""
@@ -356,49 +358,3 @@ class PFPConfig:
             _check(not unknown, f"Unknown fields {sorted(unknown)} in config part {f.name!r}.")
             parts[f.name] = part_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d[f.name].items()})
         return cls(**parts)
-
-
-def _debug() -> PFPConfig:
-    return PFPConfig(
-        name="debug",
-        data=DataConfig(image_size=(32, 32), past_frames=3, future_frames=4, control_horizon=3),
-        perception=PerceptionConfig(stage_channels=(8, 16), out_channels=16, motion_channels=4),
-        dynamics=DynamicsConfig(channels=(12, 16), residual_convs=1),
-        distribution=DistributionConfig(latent_dim=4, channels=(8, 8)),
-        future=FutureConfig(layers=2, residual_convs=1),
-        decoder=DecoderConfig(channels=(8, 8, 4)),
-        control=ControlConfig(conv_channels=(8, 8), trunk=(32,), branch=(16,)),
-        train=TrainConfig(batch_size=2, steps=4, eval_every=2, checkpoint_every=2, log_every=1),
-    )
-
-
-def _cpu() -> PFPConfig:
-    return PFPConfig(
-        name="cpu",
-        data=DataConfig(image_size=(64, 64), past_frames=5, future_frames=10, control_horizon=5),
-        perception=PerceptionConfig(stage_channels=(16, 32, 64), out_channels=64, motion_channels=16),
-        dynamics=DynamicsConfig(channels=(32, 36, 40, 44), residual_convs=1),
-        distribution=DistributionConfig(latent_dim=16, channels=(32, 32)),
-        future=FutureConfig(layers=3, residual_convs=1),
-        decoder=DecoderConfig(channels=(16, 16, 8)),
-        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16)),
-        train=TrainConfig(batch_size=8, steps=2000, eval_every=250, checkpoint_every=250, log_every=25),
-    )
-
-
-def _paper() -> PFPConfig:
-    return PFPConfig(
-        name="paper",
-        data=DataConfig(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),
-        perception=PerceptionConfig(stage_channels=(64, 128, 256), blocks_per_stage=2, out_channels=128,
-                                    motion_channels=32),
-        dynamics=DynamicsConfig(channels=(80, 88, 96, 104), residual_convs=4),
-        distribution=DistributionConfig(latent_dim=16, channels=(52, 52)),
-        future=FutureConfig(layers=5, residual_convs=3),
-        decoder=DecoderConfig(channels=(32, 32, 16)),
-        control=ControlConfig(),
-        train=TrainConfig(batch_size=4, steps=200_000, eval_every=5000, checkpoint_every=5000, log_every=100),
-    )
-
-
-_PRESET_FACTORIES = {"debug": _debug, "cpu": _cpu, "paper": _paper}

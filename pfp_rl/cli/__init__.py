@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import sys
 
-SUBCOMMANDS: tuple[str, ...] = ("params",)
+SUBCOMMANDS: tuple[str, ...] = ("params", "collect", "drive", "study", "train", "evaluate", "visualize", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -18,7 +17,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Probabilistic future prediction for driving (Hu et al., ECCV 2020) on highway-env, "
         "as TorchRL modules.",
     )
-    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    subparsers = parser.add_subparsers(dest="subcommand", metavar="COMMAND")
     for name in SUBCOMMANDS:
         importlib.import_module(f"pfp_rl.cli.{name}").add_parser(subparsers)
     return parser
@@ -27,11 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.command is None:
+    if args.subcommand is None:
         parser.print_help()
         return 0
     return int(args.func(args) or 0)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -67,7 +67,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     add_config_arguments(p)
     p.add_argument("--steps", type=int, help="optimisation steps (default: the preset's)")
     p.add_argument("--batch-size", type=int, help="sequences per step and rank")
-    p.add_argument("--lr", type=float, help="Adam learning rate (default 3e-4)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's; paper 3e-4, cpu 1e-3)")
     p.add_argument("--pretrain-steps", type=int, help="single-frame perception pre-training steps, then frozen")
     p.add_argument("--seed", type=int)
     p.add_argument("--eval-every", type=int)

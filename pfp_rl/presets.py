@@ -1,0 +1,67 @@
+"""The presets of :meth:`pfp_rl.config.PFPConfig.preset`: ``debug`` (tiny, for tests), ``cpu``
+(trainable on 2 CPU cores at 64x64) and ``paper`` (the paper's sizes, appendix A.2)."""
+from __future__ import annotations
+
+from pfp_rl.config import (
+    PRESETS,
+    ControlConfig,
+    DataConfig,
+    DecoderConfig,
+    DistributionConfig,
+    DynamicsConfig,
+    FutureConfig,
+    PerceptionConfig,
+    PFPConfig,
+    TrainConfig,
+)
+
+
+def _debug() -> PFPConfig:
+    return PFPConfig(
+        name="debug",
+        data=DataConfig(image_size=(32, 32), past_frames=3, future_frames=4, control_horizon=3),
+        perception=PerceptionConfig(stage_channels=(8, 16), out_channels=16, motion_channels=4),
+        dynamics=DynamicsConfig(channels=(12, 16), residual_convs=1),
+        distribution=DistributionConfig(latent_dim=4, channels=(8, 8)),
+        future=FutureConfig(layers=2, residual_convs=1),
+        decoder=DecoderConfig(channels=(8, 8, 4)),
+        control=ControlConfig(conv_channels=(8, 8), trunk=(32,), branch=(16,)),
+        train=TrainConfig(batch_size=2, steps=4, eval_every=2, checkpoint_every=2, log_every=1),
+    )
+
+
+def _cpu() -> PFPConfig:
+    return PFPConfig(
+        name="cpu",
+        data=DataConfig(image_size=(64, 64), past_frames=5, future_frames=10, control_horizon=5),
+        perception=PerceptionConfig(stage_channels=(16, 32, 64), out_channels=64, motion_channels=16),
+        dynamics=DynamicsConfig(channels=(32, 36, 40, 44), residual_convs=1),
+        distribution=DistributionConfig(latent_dim=16, channels=(32, 32)),
+        future=FutureConfig(layers=3, residual_convs=1),
+        decoder=DecoderConfig(channels=(16, 16, 8)),
+        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16)),
+        # A CPU budget of minutes, not the paper's 200k steps: a higher learning rate and single-frame
+        # pre-training of perception. Measured on the demo's data (4 min of training each, 270-290
+        # steps): lr 1e-3 with 300 pre-training steps reached 0.18 future mIoU, lr 3e-4 with 40 0.05.
+        train=TrainConfig(lr=1e-3, batch_size=8, steps=2000, pretrain_steps=300, eval_every=250,
+                          checkpoint_every=250, log_every=25),
+    )
+
+
+def _paper() -> PFPConfig:
+    return PFPConfig(
+        name="paper",
+        data=DataConfig(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),
+        perception=PerceptionConfig(stage_channels=(64, 128, 256), blocks_per_stage=2, out_channels=128,
+                                    motion_channels=32),
+        dynamics=DynamicsConfig(channels=(80, 88, 96, 104), residual_convs=4),
+        distribution=DistributionConfig(latent_dim=16, channels=(52, 52)),
+        future=FutureConfig(layers=5, residual_convs=3),
+        decoder=DecoderConfig(channels=(32, 32, 16)),
+        control=ControlConfig(),
+        train=TrainConfig(batch_size=4, steps=200_000, eval_every=5000, checkpoint_every=5000, log_every=100),
+    )
+
+
+PRESET_FACTORIES = {"debug": _debug, "cpu": _cpu, "paper": _paper}
+assert tuple(PRESET_FACTORIES) == PRESETS, PRESETS

@@ -1,0 +1,637 @@
+"""The paper's tables on highway-env: collect data, train every variant, evaluate, write the report.
+
+:func:`run_study` is what ``pfp-rl study`` and ``benchmarks/study.py`` run. It
+
+1. collects an expert training set and a held-out test set on disjoint seeds, one dataset per
+   scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data`);
+2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.train.train`) on the mixed
+   training sets (:class:`pfp_rl.sources.MixedSequenceSource`);
+3. evaluates it on fixed test windows (:func:`pfp_rl.evaluate.evaluate`: Tables 1, 2, 4) and records
+   the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
+4. drives the best imitation policy and the planner closed-loop next to the expert
+   (:func:`pfp_rl.drive.drive`);
+5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study_tables`).
+
+Everything lands under one study folder::
+
+    OUT/study.json                        settings, data sizes, machine, one entry per invocation
+    OUT/data/{train,test}/<scenario>/     expert datasets (pfp_rl.data)
+    OUT/runs/<variant>/                   a pfp_rl.train run folder, plus done.json when evaluated
+    OUT/drive/<policy>.json               closed-loop results
+    OUT/figures/                          sampled futures
+
+It is resumable at every level: collection continues after the last finished episode, a variant
+with a ``done.json`` is skipped, a variant killed mid-training resumes from its latest checkpoint,
+and a driving result on disk is kept. The report is rendered from what is on disk after every
+variant, so a partial study still writes one, marked partial.
+
+Examples:
+    >>> settings = StudySettings.smoke()
+    >>> [v.name for v in study_variants()][:3]
+    ['temporal_block-prob', 'static', 'temporal_block-det']
+    >>> run_study(settings, out="runs/study-quick")  # doctest: +SKIP
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import torch
+
+from pfp_rl import keys
+from pfp_rl.config import PFPConfig
+from pfp_rl.study_variants import Variant, study_variants
+
+__all__ = [
+    "STUDY_SCENARIOS", "Variant", "StudySettings", "study_variants", "run_study", "load_results",
+    "DEFAULT_CHECKPOINTS", "default_checkpoint",
+]
+
+STUDY_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout", "highway")
+AMBIGUOUS_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout")
+"""Scenarios whose futures branch (routes at junctions): the positives of the entropy AUROC."""
+TEST_SEED_OFFSET = 100_000
+DRIVE_SEED_OFFSET = 200_000
+DEFAULT_CHECKPOINTS: dict[str, str] = {"model": "cpu.pt", "planner": "cpu_planner.pt"}
+"""Files under ``pfp_rl/assets/`` that a full cpu-preset study writes: the best probabilistic model
+(by M_perception) and the action-conditioned model the planner needs."""
+ASSETS = Path(__file__).resolve().parent / "assets"
+
+@dataclass(frozen=True)
+class StudySettings:
+    """The study's budget: preset, data sizes, training steps, evaluation and driving sizes."""
+
+    preset: str = "cpu"
+    steps: int = 500
+    """Training steps per variant."""
+    batch_size: int | None = None
+    """Sequences per training step (default: the preset's)."""
+    train_episodes: int = 40
+    """Expert episodes per scenario in the training set."""
+    test_episodes: int = 12
+    """Expert episodes per scenario in the test set (seeds start at seed + TEST_SEED_OFFSET)."""
+    test_sequences: int = 64
+    """Fixed test windows per scenario."""
+    eval_batch_size: int = 16
+    num_samples: int = 4
+    """Latent samples per test window (best-of-N, DDM)."""
+    duration: float | None = None
+    """Episode time limit of collection in seconds (default: each scenario's)."""
+    drive_episodes: int = 3
+    """Closed-loop episodes per scenario of the expert and the imitation policy."""
+    planner_episodes: int = 2
+    """Closed-loop episodes per scenario of the planner (about 1 s per decision on 2 CPU cores)."""
+    drive_max_steps: int | None = None
+    planner_candidates: int = 32
+    planner_top_k: int = 4
+    planner_optim_steps: int = 2
+    seed: int = 0
+    workers: int = 2
+    """Collection processes."""
+    jobs: int = 2
+    """Variants trained at the same time, each in its own process (with ``threads`` torch threads)."""
+    threads: int | None = None
+    """torch threads per process (default: torch's; 1 when ``jobs > 1``). On a busy machine use 1:
+    with two threads per process, an oversubscribed CPU made evaluation 8x slower here."""
+    time_budget_s: float | None = None
+    """Stop starting (and cut, with a checkpoint) training once this invocation has run this long."""
+    ship_default: bool = False
+    """Copy the best checkpoints into ``pfp_rl/assets/`` (only for a full cpu-preset study)."""
+    variants: tuple[str, ...] | None = None
+    """Only these variant names (default: all)."""
+    quick: bool = False
+
+    def __post_init__(self) -> None:
+        known = {v.name for v in study_variants()}
+        unknown = sorted(set(self.variants or ()) - known)
+        if unknown:
+            raise ValueError(f"Unknown study variants {unknown}; expected some of {sorted(known)}.")
+        for name in ("steps", "train_episodes", "test_episodes", "test_sequences", "eval_batch_size",
+                     "drive_episodes", "planner_episodes", "workers", "jobs"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"StudySettings.{name} must be >= 1, got {getattr(self, name)}.")
+        if self.num_samples < 2:
+            raise ValueError(f"StudySettings.num_samples must be >= 2 (DDM compares samples), got {self.num_samples}.")
+        if self.ship_default and self.preset != "cpu":
+            raise ValueError(f"ship_default ships cpu-preset checkpoints; got preset={self.preset!r}.")
+
+    @staticmethod
+    def smoke(**changes: Any) -> StudySettings:
+        """A smoke test: debug preset, one or two short episodes per scenario, a few steps."""
+        base = dict(preset="debug", steps=4, train_episodes=2, test_episodes=1, test_sequences=4,
+                    eval_batch_size=4, num_samples=2, duration=4.0, drive_episodes=1, planner_episodes=1,
+                    drive_max_steps=4, jobs=1,
+                    planner_candidates=8, planner_top_k=2, planner_optim_steps=1, workers=1, threads=1, quick=True)
+        return StudySettings(**{**base, **changes})
+
+    def base_config(self) -> PFPConfig:
+        cfg = PFPConfig.preset(self.preset)
+        every = max(1, self.steps // 4)
+        # Held-out losses once, at the end (the report's numbers come from pfp_rl.evaluate).
+        train = {"steps": self.steps, "seed": self.seed, "eval_every": self.steps,
+                 "checkpoint_every": max(1, min(every, 100)), "log_every": max(1, min(every, 25))}
+        if self.batch_size is not None:
+            train["batch_size"] = self.batch_size
+        return cfg.replace(train=train)
+
+    def selected(self) -> list[Variant]:
+        variants = study_variants()
+        return [v for v in variants if self.variants is None or v.name in self.variants]
+
+
+def _log(message: str) -> None:
+    print(f"[study {time.strftime('%H:%M:%S')}] {message}", flush=True)
+
+
+def machine_info() -> dict[str, Any]:
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"cpu": cpu, "logical_cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "torch": torch.__version__, "python": platform.python_version(),
+            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+
+
+def _write_json(path: Path, payload: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, default=_json_default, allow_nan=False))
+    os.replace(tmp, path)
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, torch.Tensor):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+def _finite(value: Any) -> Any:
+    """NaN/inf -> None, recursively (strict JSON)."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(v) for v in value]
+    return value
+
+
+# Data ------------------------------------------------------------------------------------------
+
+
+def _collect(path: Path, scenario: str, episodes: int, *, seed: int, settings: StudySettings,
+             image_size: tuple[int, int]) -> dict:
+    """The dataset at ``path`` with at least ``episodes`` episodes; continues an interrupted one."""
+    from pfp_rl.data import MANIFEST, collect_expert_data, load_expert_data
+
+    kwargs = dict(image_size=image_size, duration=settings.duration, workers=settings.workers, progress=False)
+    if (path / MANIFEST).exists():
+        _, manifest = load_expert_data(path)
+        if manifest["episodes"] >= episodes:
+            return manifest
+        _log(f"  {path}: {manifest['episodes']}/{episodes} episodes, continuing")
+        return collect_expert_data(path, scenario, episodes - manifest["episodes"], **kwargs)[1]
+    if path.exists():  # killed before its first episode was written: nothing to keep
+        shutil.rmtree(path)
+    return collect_expert_data(path, scenario, episodes, seed=seed, **kwargs)[1]
+
+
+def prepare_data(settings: StudySettings, root: Path, config: PFPConfig) -> dict[str, dict[str, dict]]:
+    """Collect (or reuse) the train and test sets: ``{"train"|"test": {scenario: manifest}}``."""
+    sizes = {"train": (settings.train_episodes, settings.seed), "test": (settings.test_episodes,
+                                                                          settings.seed + TEST_SEED_OFFSET)}
+    out: dict[str, dict[str, dict]] = {}
+    for split, (episodes, seed) in sizes.items():
+        out[split] = {}
+        for scenario in STUDY_SCENARIOS:
+            start = time.monotonic()
+            manifest = _collect(root / split / scenario, scenario, episodes, seed=seed, settings=settings,
+                                image_size=tuple(config.data.image_size))
+            _log(f"  {split}/{scenario}: {manifest['episodes']} episodes, {manifest['frames']} frames, seeds "
+                 f"{min(manifest['seeds'])}..{max(manifest['seeds'])} ({time.monotonic() - start:.0f} s)")
+            out[split][scenario] = {k: manifest[k] for k in ("episodes", "frames", "seeds", "metres_per_pixel",
+                                                               "frame_rate", "image_size")}
+    return out
+
+
+def fixed_test_windows(root: Path, config: PFPConfig, settings: StudySettings) -> dict[str, list]:
+    """The fixed test windows of each scenario (uniform, reproducible from the study seed)."""
+    from pfp_rl.sources import fixed_batches
+
+    return {scenario: fixed_batches([root / "test" / scenario], config, sequences=settings.test_sequences,
+                                    batch_size=settings.eval_batch_size, seed=settings.seed + 1234)
+            for scenario in STUDY_SCENARIOS}
+
+
+# One variant ------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def entropy_records(model, batches: dict[str, list]) -> list[dict[str, Any]]:
+    """Per test window: its scenario, whether it is straight lane keeping, the present entropy."""
+    from tensordict.nn import InteractionType, set_interaction_type
+
+    from pfp_rl.envs.expert import STRAIGHT
+    from pfp_rl.metrics import differential_entropy
+
+    present = model.with_latent_source("present").eval()
+    records = []
+    for scenario, scenario_batches in batches.items():
+        for batch in scenario_batches:
+            with set_interaction_type(InteractionType.DETERMINISTIC):
+                out = present(batch.clone(False))
+            entropy = differential_entropy(out.get(keys.PRESENT_SCALE)).tolist()
+            straight = (batch.get(keys.MANOEUVRE) == STRAIGHT).all(-1).tolist()
+            records += [{"scenario": scenario, "straight": bool(s), "entropy": float(e)}
+                        for s, e in zip(straight, entropy)]
+    return records
+
+
+def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,
+                batches: dict[str, list], time_budget_s: float | None) -> dict | None:
+    """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
+    from pfp_rl.checkpoint import load_model
+    from pfp_rl.evaluate import evaluate
+    from pfp_rl.model import parameter_counts
+    from pfp_rl.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.train import train
+
+    config = variant.config(settings.base_config())
+    ckpt = run_dir / "checkpoints" / "latest.pt"
+    summary_path = run_dir / "train_summary.json"
+    start = time.monotonic()
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
+    if summary is None or summary.get("stopped") != "steps" or summary.get("step", 0) < config.train.steps:
+        datasets = open_datasets([data_root / "train" / s for s in STUDY_SCENARIOS], config)
+        source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length,
+                                     batch_size=config.train.batch_size, present_index=config.data.present_index)
+        # A small fixed held-out batch for train's periodic losses and latent-collapse alarms.
+        held_out = [torch.cat([batches[scenario][0][:4] for scenario in STUDY_SCENARIOS])]
+        result = train(config, sample=source, eval_batches=held_out, out=run_dir, resume=ckpt.exists(),
+                       time_budget_s=time_budget_s, tensorboard=False,
+                       progress=settings.jobs == 1 and not settings.quick and sys.stderr.isatty())
+        summary = dataclasses.asdict(result)
+        if result.stopped != "steps":
+            return None
+    train_s = time.monotonic() - start
+    model = load_model(ckpt)
+    start = time.monotonic()
+    all_batches = [b for scenario in STUDY_SCENARIOS for b in batches[scenario]]
+    evaluation = evaluate(model, all_batches, num_samples=settings.num_samples)
+    entropy = entropy_records(model, batches) if config.distribution.probabilistic else []
+    eval_s = time.monotonic() - start
+    return _finite({
+        "variant": variant.name, "label": variant.label, "overrides": variant.overrides,
+        "config": config.to_dict(), "parameters": sum(parameter_counts(model).values()),
+        "train": {k: summary.get(k) for k in ("step", "stopped", "losses", "eval", "seconds")},
+        "eval": evaluation, "entropy": entropy,
+        "seconds": {"train": train_s, "eval": eval_s}, "torch_threads": torch.get_num_threads(),
+        "jobs": settings.jobs, "checkpoint": str(ckpt),
+    })
+
+
+# Driving, figures, shipping ---------------------------------------------------------------------
+
+
+def _best(done: dict[str, dict], names: list[str], score: Callable[[dict], float | None], *, lower: bool) -> str | None:
+    scored = [(score(done[n]), n) for n in names if n in done and score(done[n]) is not None]
+    if not scored:
+        return None
+    return (min(scored) if lower else max(scored))[1]
+
+
+def _m_perception(record: dict) -> float | None:
+    return record["eval"]["perception"]["sample"]["mean"].get("m_perception")
+
+
+def _control_mae(record: dict) -> float | None:
+    control = record["eval"]["control"]
+    values = [control["steering"][0], control["speed"][0]]
+    return None if any(v is None for v in values) else sum(values)
+
+
+def best_imitation(done: dict[str, dict]) -> str | None:
+    """The variant with the lowest balanced steering + speed MAE (Table 4) drives by imitation."""
+    return _best(done, [n for n in done if n != "planner"], _control_mae, lower=True)
+
+
+def best_model(done: dict[str, dict]) -> str | None:
+    """The probabilistic variant (not the planner's) with the highest M_perception (Table 1)."""
+    names = [n for n, r in done.items() if r["config"]["distribution"]["probabilistic"] and n != "planner"]
+    return _best(done, names, _m_perception, lower=False)
+
+
+def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> dict[str, dict]:
+    """Closed-loop driving of the expert, the best imitation policy and the planner; cached on disk."""
+    from pfp_rl.drive import drive, summarize
+
+    jobs = {"expert": None, "imitation": best_imitation(done), "plan": "planner" if "planner" in done else None}
+    results: dict[str, dict] = {}
+    for policy, variant in jobs.items():
+        path = out / "drive" / f"{policy}.json"
+        if path.exists():
+            cached = json.loads(path.read_text())
+            if cached.get("variant") == variant:
+                results[policy] = cached
+                continue
+        if policy != "expert" and variant is None:
+            continue
+        start = time.monotonic()
+        episodes = settings.planner_episodes if policy == "plan" else settings.drive_episodes
+        _log(f"driving: {policy}{f' ({variant})' if variant else ''}, {episodes} episode(s) per scenario")
+        checkpoint = done[variant]["checkpoint"] if variant else None
+        planner_kwargs = {}
+        if policy == "plan":
+            planner_kwargs = dict(num_candidates=settings.planner_candidates, top_k=settings.planner_top_k,
+                                  optim_steps=settings.planner_optim_steps)
+        per_scenario = {}
+        for scenario in STUDY_SCENARIOS:
+            runs = drive(policy, checkpoint=checkpoint, scenario=scenario, episodes=episodes,
+                         seed=settings.seed + DRIVE_SEED_OFFSET, max_steps=settings.drive_max_steps,
+                         image_size=tuple(settings.base_config().data.image_size), **planner_kwargs)
+            per_scenario[scenario] = {"summary": summarize(runs), "episodes": [dataclasses.asdict(e) for e in runs]}
+        results[policy] = _finite({"policy": policy, "variant": variant, "scenarios": per_scenario,
+                                   "seconds": time.monotonic() - start})
+        _write_json(path, results[policy])
+    return results
+
+
+def default_checkpoint(role: str = "model") -> Path:
+    """The checkpoint a full cpu-preset study shipped in ``pfp_rl/assets/`` ("model" or "planner")."""
+    if role not in DEFAULT_CHECKPOINTS:
+        raise ValueError(f"Unknown default checkpoint {role!r}; expected one of {tuple(DEFAULT_CHECKPOINTS)}.")
+    path = ASSETS / DEFAULT_CHECKPOINTS[role]
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"No default {role} checkpoint at {path}: this install ships none. Pass --checkpoint CKPT, or write "
+            f"it with the full cpu-preset study (`pfp-rl study`), which copies its best model there."
+        )
+    return path
+
+
+def ship_checkpoints(done: dict[str, dict]) -> dict[str, str]:
+    """Weights-only copies of the best model and the planner's model in ``pfp_rl/assets/``."""
+    from pfp_rl.checkpoint import load_model, save_checkpoint
+
+    shipped = {}
+    for role, variant in (("model", best_model(done)), ("planner", "planner" if "planner" in done else None)):
+        if variant is None:
+            continue
+        model = load_model(done[variant]["checkpoint"])
+        path = ASSETS / DEFAULT_CHECKPOINTS[role]
+        save_checkpoint(path, model=model, step=done[variant]["train"]["step"], rng=False,
+                        extra={"study_variant": variant})
+        path.chmod(0o644)  # save_checkpoint's temporary file is private (0600); package data must be readable
+        shipped[role] = f"pfp_rl/assets/{path.name} ({variant}, {path.stat().st_size / 1e6:.1f} MB)"
+        _log(f"shipped {shipped[role]}")
+    return shipped
+
+
+def make_figures(report_dir: Path, done: dict[str, dict], batches: dict[str, list], *,
+                 num_samples: int = 3) -> list[str]:
+    """Sampled futures of the best model at the intersection test windows where its samples differ most."""
+    import torch
+
+    from pfp_rl.checkpoint import load_model
+    from pfp_rl.train import sample_diversity
+    from pfp_rl.visualize import visualize
+
+    variant = best_model(done)
+    if variant is None:
+        return []
+    model = load_model(done[variant]["checkpoint"])
+    windows = [b[i : i + 1] for b in batches["intersection"] for i in range(b.shape[0])]
+    torch.manual_seed(0)
+    scores = [sample_diversity(model, w, samples=num_samples)["sample_diversity"] for w in windows]
+    order = sorted(range(len(windows)), key=lambda i: -scores[i])[:2]
+    chosen = torch.cat([windows[i] for i in order])
+    out_dir = report_dir / "figures" / "study_intersection"
+    paths = visualize(model, [chosen], out_dir, sequences=len(order), num_samples=num_samples)
+    _log(f"figures: {variant}, intersection windows with sample diversity "
+         f"{', '.join(f'{scores[i]:.3f}' for i in order)} -> {out_dir}")
+    return [{"path": str(p), "variant": variant, "sample_diversity": scores[i], "num_samples": num_samples}
+            for p, i in zip(paths, order)]
+
+
+def _exit_with_parent() -> None:
+    """End this worker when the study process dies, so a killed study leaves no orphan writing checkpoints."""
+    import threading
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(2)
+            if os.getppid() != parent:
+                os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _variant_job(name: str, settings: StudySettings, out: str, deadline: float | None,
+                 batches: dict[str, list] | None) -> tuple[str, str, dict | None]:
+    """Train and evaluate one variant and write its ``done.json``: (name, status, record).
+
+    Status: "done", "budget" (the deadline passed before it started), "cut" (stopped by the deadline
+    mid-training, checkpoint kept) or an error message. Runs in-process or in a worker process (then
+    with ``settings.threads`` or 1 torch thread, and the test windows rebuilt from disk).
+    """
+    out_path = Path(out)
+    if batches is None:  # in a worker process
+        _exit_with_parent()
+        torch.set_num_threads(settings.threads or 1)
+        batches = fixed_test_windows(out_path / "data", settings.base_config(), settings)
+    left = None if deadline is None else deadline - time.time()
+    if left is not None and left <= 0:
+        return name, "budget", None
+    if settings.jobs > 1:
+        _log(f"{name}: training {settings.steps} steps, then evaluating")
+    variant = next(v for v in study_variants() if v.name == name)
+    run_dir = out_path / "runs" / name
+    try:
+        record = run_variant(variant, settings, data_root=out_path / "data", run_dir=run_dir, batches=batches,
+                             time_budget_s=left)
+    except Exception as err:  # noqa: BLE001 - one broken variant must not lose the others
+        import traceback
+
+        traceback.print_exc()
+        return name, f"{type(err).__name__}: {err}", None
+    if record is None:
+        return name, "cut", None
+    _write_json(run_dir / "done.json", record)
+    return name, "done", record
+
+
+# The study --------------------------------------------------------------------------------------
+
+
+def load_results(out: str | Path) -> dict[str, Any]:
+    """Everything the report shows, read back from a study folder."""
+    out = Path(out)
+    meta = json.loads((out / "study.json").read_text()) if (out / "study.json").exists() else {}
+    done = {}
+    for variant in study_variants():
+        path = out / "runs" / variant.name / "done.json"
+        if path.exists():
+            done[variant.name] = json.loads(path.read_text())
+            # Relative to this folder, so a study moved or resumed from another directory still finds it.
+            done[variant.name]["checkpoint"] = str(path.parent / "checkpoints" / "latest.pt")
+    drive = {p.stem: json.loads(p.read_text()) for p in sorted((out / "drive").glob("*.json"))} \
+        if (out / "drive").exists() else {}
+    return {"study": meta, "variants": done, "drive": drive}
+
+
+def _write_report(out: Path, report: Path, *, partial: bool, notes: list[str]) -> None:
+    from pfp_rl.study_tables import render_report, results_json
+
+    results = load_results(out)
+    results["study"]["notes"] = notes
+    report.parent.mkdir(parents=True, exist_ok=True)
+    report.write_text(render_report(results, partial=partial, report_dir=str(report.parent)))
+    _write_json(report.with_suffix(".json"), _finite(results_json(results, partial=partial)))
+
+
+def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | None = None,
+              command: str | None = None) -> dict[str, Any]:
+    """Run (or resume) the study in ``out``; returns :func:`load_results` of the finished parts.
+
+    Args:
+        settings: the budget (see :class:`StudySettings`).
+        out: the study folder.
+        report: where to write the Markdown report (and ``.json`` beside it); default ``OUT/RESULTS.md``.
+        command: the command line to record in the report.
+    """
+    out = Path(out)
+    report = Path(report) if report is not None else out / "RESULTS.md"
+    start = time.monotonic()
+    if settings.threads is not None:
+        torch.set_num_threads(settings.threads)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if load > 1 and torch.get_num_threads() > 1:
+        _log(f"warning: the machine is busy (load average {load:.1f}); with {torch.get_num_threads()} torch threads "
+             "per process an oversubscribed CPU slows training and evaluation several-fold: consider --threads 1")
+    base = settings.base_config()
+    variants = settings.selected()
+    meta_path = out / "study.json"
+    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {"invocations": []}
+    if meta.get("settings") and meta["settings"] != _settings_dict(settings, ignore_budget=True):
+        _log("warning: this folder was started with other settings; finished variants keep theirs")
+    invocation = {"command": command or " ".join(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                  "machine": machine_info(), "seconds": None}
+    meta.update(settings=_settings_dict(settings, ignore_budget=True), preset=settings.preset, quick=settings.quick,
+                variants=[v.name for v in variants])
+    meta["invocations"].append(invocation)
+    _write_json(meta_path, meta)
+    notes: list[str] = []
+
+    def save_meta() -> None:
+        invocation["seconds"] = time.monotonic() - start
+        _write_json(meta_path, meta)
+
+    _log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
+    _log("collecting expert data (train seeds from {0}, test seeds from {1})".format(
+        settings.seed, settings.seed + TEST_SEED_OFFSET))
+    data_start = time.monotonic()
+    meta["data"] = prepare_data(settings, out / "data", base)
+    meta["data_seconds"] = meta.get("data_seconds") or time.monotonic() - data_start
+    batches = fixed_test_windows(out / "data", base, settings)
+    meta["test_windows"] = {s: sum(b.shape[0] for b in bs) for s, bs in batches.items()}
+    save_meta()
+
+    spent = time.monotonic() - start
+    deadline = None if settings.time_budget_s is None else time.time() + settings.time_budget_s - spent
+    todo = []
+    for i, variant in enumerate(variants, 1):
+        if (out / "runs" / variant.name / "done.json").exists():
+            _log(f"[{i}/{len(variants)}] {variant.name}: done, skipped")
+        else:
+            todo.append(variant)
+    partial = False
+    finished_times: list[float] = []
+
+    def finished(name: str, status: str, record: dict | None, seconds: float) -> None:
+        nonlocal partial
+        if status != "done":
+            partial = True
+            notes.append({"budget": f"The time budget of {settings.time_budget_s} s ran out before {name} started.",
+                          "cut": f"{name} was cut by the time budget; rerun the same command to resume it."}
+                         .get(status, f"{name} failed: {status}"))
+            _log(notes[-1])
+            return
+        seconds = record["seconds"]["train"] + record["seconds"]["eval"]  # not the wait in a worker queue
+        finished_times.append(seconds)
+        remaining = sum(1 for v in variants if not (out / "runs" / v.name / "done.json").exists())
+        eta = sum(finished_times) / len(finished_times) * remaining / settings.jobs
+        m = _m_perception(record)
+        _log(f"{name}: done in {seconds:.0f} s (train {record['seconds']['train']:.0f} s, eval "
+             f"{record['seconds']['eval']:.0f} s); M_perception {'-' if m is None else f'{m:+.1f}%'}; "
+             f"{remaining} to go, ~{eta / 60:.0f} min")
+        save_meta()
+        _write_report(out, report, partial=True, notes=notes)
+
+    if settings.jobs == 1:
+        for variant in todo:
+            _log(f"{variant.name}: training {settings.steps} steps, then evaluating")
+            v_start = time.monotonic()
+            name, status, record = _variant_job(variant.name, settings, str(out), deadline, batches)
+            finished(name, status, record, time.monotonic() - v_start)
+            if status in ("budget", "cut"):
+                break
+    else:
+        import concurrent.futures
+        import multiprocessing
+
+        _log(f"{len(todo)} variants to train, {settings.jobs} at a time ({settings.threads or 1} torch thread(s) each)")
+        pool = concurrent.futures.ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
+        with pool:
+            started = {}
+            for variant in todo:
+                future = pool.submit(_variant_job, variant.name, settings, str(out), deadline, None)
+                started[future] = time.monotonic()
+            for future in concurrent.futures.as_completed(started):
+                name, status, record = future.result()
+                finished(name, status, record, time.monotonic() - started[future])
+
+    done = load_results(out)["variants"]
+    missing = [v.name for v in variants if v.name not in done]
+    if not partial and not missing:
+        try:
+            run_driving(settings, out, done)
+        except Exception as err:  # noqa: BLE001 - keep the tables even if driving breaks
+            notes.append(f"Closed-loop driving failed: {type(err).__name__}: {err}")
+            _log(notes[-1])
+        try:
+            meta["figures"] = make_figures(report.parent, done, batches)
+        except Exception as err:  # noqa: BLE001
+            notes.append(f"Figures failed: {type(err).__name__}: {err}")
+            _log(notes[-1])
+        if settings.ship_default:
+            meta["shipped"] = ship_checkpoints(done)
+    partial = partial or bool(missing)
+    save_meta()
+    _write_report(out, report, partial=partial, notes=notes)
+    _log(f"{'PARTIAL ' if partial else ''}report: {report} (+ {report.with_suffix('.json').name}); "
+         f"{time.monotonic() - start:.0f} s this invocation")
+    return load_results(out)
+
+
+def _settings_dict(settings: StudySettings, *, ignore_budget: bool) -> dict[str, Any]:
+    d = dataclasses.asdict(settings)
+    if ignore_budget:
+        d.pop("time_budget_s")
+    d["variants"] = list(d["variants"]) if d["variants"] is not None else None
+    return d
