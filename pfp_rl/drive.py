@@ -38,13 +38,11 @@ from pfp_rl.envs.highway import make_highway_env
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, with_init_tracker
+from pfp_rl.visualize import colour_segmentation
 
 POLICIES: tuple[str, ...] = ("expert", "imitation", "plan")
 PolicyName = Literal["expert", "imitation", "plan"]
 # Label colours of the imagined segmentation (pfp_rl.envs.bev.CLASSES order).
-_PALETTE = np.array([[60, 110, 50], [90, 90, 90], [240, 240, 240], [220, 40, 40], [40, 90, 230], [150, 95, 40]],
-                    dtype=np.uint8)
-
 
 @dataclass
 class EpisodeResult:
@@ -226,7 +224,7 @@ def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneRew
         seg = imagine_along(model, pixels, actions, reward=reward)
         n_f = seg.shape[1]
         for i in sorted({0, n_f // 2 - 1, n_f - 1}):
-            panels.append(_PALETTE[seg[:, max(i, 0)].numpy()])
+            panels.append(np.stack([colour_segmentation(f, model.config.data.num_classes) for f in seg[:, max(i, 0)]]))
     gap = np.full((*panels[0].shape[:2], 2, 3), 255, dtype=np.uint8)
     video = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=2)
     video = video.repeat(4, axis=1).repeat(4, axis=2)  # nearest upsampling, small views are tiny

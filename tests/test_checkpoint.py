@@ -1,7 +1,9 @@
 """Checkpoints: round trip, atomic writes, and clear errors for missing, truncated or foreign files."""
 from __future__ import annotations
 
+import os
 import random
+import stat
 
 import numpy as np
 import pytest
@@ -110,3 +112,13 @@ def test_weights_that_do_not_fit(tmp_path, debug_model):
     torch.save(payload, payload_path)
     with pytest.raises(CheckpointError, match="do not fit this model"):
         load_model(payload_path)
+
+
+def test_checkpoint_is_readable_like_any_file_it_replaces(tmp_path, debug_model):
+    # Regression: mkstemp made every checkpoint private (0600), so shipped assets were unreadable.
+    mask = os.umask(0o022)
+    try:
+        path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    finally:
+        os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644
