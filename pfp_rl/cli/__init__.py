@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 
 SUBCOMMANDS: tuple[str, ...] = ("params", "collect", "drive", "study", "train", "evaluate", "visualize", "demo")
 
@@ -26,6 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    # torchrl logs an INFO line for every replay-buffer storage it opens; keep the progress readable.
+    logging.getLogger("torchrl").setLevel(logging.WARNING)
     if args.subcommand is None:
         parser.print_help()
         return 0
