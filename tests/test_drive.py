@@ -71,8 +71,9 @@ def test_cli_drive_plan(checkpoint, tmp_path):
 
 
 @pytest.mark.slow
-def test_cli_drive_error_is_a_message():
+def test_cli_drive_error_is_a_message(tmp_path):
+    missing = tmp_path / "nowhere.pt"
     cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
-           "--policy", "plan", "--episodes", "1"]
+           "--policy", "plan", "--checkpoint", str(missing), "--episodes", "1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
-    assert proc.returncode == 2 and "--checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 2 and str(missing) in proc.stderr and "Traceback" not in proc.stderr

@@ -18,7 +18,8 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("drive", help="closed-loop driving with collision rate, speed, completion",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, choices=POLICIES, help="who drives")
-    p.add_argument("--checkpoint", default=None, help="trained model (needed for imitation and plan)")
+    p.add_argument("--checkpoint", default=None, help="trained model for imitation and plan (default: the one shipped in pfp_rl/assets; "
+                   "the action-conditioned planner model for plan)")
     p.add_argument("--scenario", default="highway", choices=tuple(SCENARIOS), help="highway-env scenario")
     p.add_argument("--episodes", type=int, default=1, help="episodes (seed, seed + 1, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
@@ -40,7 +41,15 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.checkpoint import CheckpointError
     from pfp_rl.drive import drive, format_table, write_results
 
+    from pfp_rl.cli.defaults import checkpoint_or_default
+
     planner_kwargs = {}
+    if args.policy != "expert":
+        try:
+            args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "model")
+        except FileNotFoundError as err:
+            print(f"pfp-rl drive: error: {err}", file=sys.stderr)
+            return 2
     if args.policy == "plan":
         planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
                               optim_steps=args.optim_steps)
@@ -51,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
             image_size=(args.resolution, args.resolution), video_dir=args.video, video_episodes=args.video_episodes,
             **planner_kwargs,
         )
-    except (ValueError, CheckpointError) as err:  # bad input: a message, not a traceback
+    except (ValueError, FileNotFoundError, CheckpointError) as err:  # bad input: a message, not a traceback
         print(f"pfp-rl drive: error: {err}", file=sys.stderr)
         return 2
     print(format_table(results))

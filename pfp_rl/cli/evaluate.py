@@ -13,8 +13,10 @@ from pathlib import Path
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluation tables of a checkpoint (Markdown + JSON)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="a checkpoint written by `pfp-rl train`")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="held-out dataset folders")
+    p.add_argument("--checkpoint", default=None,
+                   help="a checkpoint written by `pfp-rl train` (default: the one shipped in pfp_rl/assets)")
+    p.add_argument("--data", nargs="+", default=None, metavar="PATH",
+                   help="held-out dataset folders (default: collect 2 held-out intersection episodes)")
     p.add_argument("--out", default=None, help="output folder (default: next to the checkpoint's run, RUN/eval)")
     p.add_argument("--sequences", type=int, default=64, help="held-out sequences to evaluate (default 64)")
     p.add_argument("--samples", type=int, default=4, help="latent samples per sequence, N of best-of-N and DDM")
@@ -24,25 +26,31 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def default_out(checkpoint: str) -> Path:
+def default_out(checkpoint: str, name: str = "eval") -> Path:
+    """RUN/<name> for a run's checkpoint, ./pfp_<name> for any other file (e.g. the shipped one)."""
     path = Path(checkpoint)
-    run = path.parent.parent if path.parent.name == "checkpoints" else path.parent
-    return run / "eval"
+    if path.parent.name == "checkpoints":
+        return path.parent.parent / name
+    return Path(f"pfp_{name}")
 
 
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.distributed import default_device
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
 
     try:
-        report = evaluate_checkpoint(args.checkpoint, list(args.data), sequences=args.sequences,
+        args.checkpoint = checkpoint_or_default(args.checkpoint)
+        out = Path(args.out) if args.out else default_out(args.checkpoint)
+        data = data_or_fresh(args.data, args.checkpoint, out)
+        report = evaluate_checkpoint(args.checkpoint, data, sequences=args.sequences,
                                      batch_size=args.batch_size, num_samples=args.samples,
                                      device=args.device or default_device(), seed=args.seed)
     except (ValueError, FileNotFoundError, CheckpointError) as err:
         print(f"pfp-rl eval: error: {err}", file=sys.stderr)
         return 2
-    md, js = write_report(report, args.out or default_out(args.checkpoint))
+    md, js = write_report(report, out)
     print(format_markdown(report, per_horizon=False))
     print(f"wrote {md} and {js}")
     return 0

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from pfp_rl.cli.evaluate import default_out
 
@@ -14,8 +15,10 @@ from pfp_rl.cli.evaluate import default_out
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("visualize", help="PNG / GIF pictures of sampled futures",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="a checkpoint written by `pfp-rl train`")
-    p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="dataset folders to draw sequences from")
+    p.add_argument("--checkpoint", default=None,
+                   help="a checkpoint written by `pfp-rl train` (default: the one shipped in pfp_rl/assets)")
+    p.add_argument("--data", nargs="+", default=None, metavar="PATH",
+                   help="dataset folders to draw sequences from (default: collect 2 held-out intersection episodes)")
     p.add_argument("--out", default=None, help="output folder (default RUN/pictures)")
     p.add_argument("--sequences", type=int, default=3, help="sequences to draw (default 3)")
     p.add_argument("--samples", type=int, default=3, help="futures sampled per sequence (default 3)")
@@ -27,14 +30,17 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.checkpoint import CheckpointError, load_model
+    from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.distributed import default_device
     from pfp_rl.sources import fixed_batches
     from pfp_rl.visualize import visualize
 
-    out = args.out or default_out(args.checkpoint).with_name("pictures")
     try:
+        args.checkpoint = checkpoint_or_default(args.checkpoint)
+        out = Path(args.out) if args.out else default_out(args.checkpoint, "pictures")
+        data = data_or_fresh(args.data, args.checkpoint, out)
         model = load_model(args.checkpoint, device=args.device or default_device())
-        batches = fixed_batches(list(args.data), model.config, sequences=args.sequences,
+        batches = fixed_batches(data, model.config, sequences=args.sequences,
                                 batch_size=args.sequences, seed=args.seed)
         paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples,
                           gif=not args.no_gif)

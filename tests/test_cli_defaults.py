@@ -1,0 +1,52 @@
+"""eval / visualize / drive on a fresh install: the shipped checkpoint and freshly collected data."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import pfp_rl.study
+from pfp_rl.checkpoint import save_checkpoint
+from pfp_rl.cli import main
+from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
+from pfp_rl.config import PFPConfig
+from pfp_rl.data import MANIFEST
+from pfp_rl.model import build_model
+
+
+@pytest.fixture
+def shipped(tmp_path, monkeypatch):
+    """A debug model installed as the shipped default checkpoint."""
+    assets = tmp_path / "assets"
+    assets.mkdir()
+    save_checkpoint(assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"], model=build_model("debug"), rng=False)
+    monkeypatch.setattr(pfp_rl.study, "ASSETS", assets)
+    return assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"]
+
+
+def test_an_explicit_checkpoint_wins(shipped):
+    assert checkpoint_or_default("mine.pt") == "mine.pt"
+    assert checkpoint_or_default(None) == str(shipped)
+
+
+def test_no_shipped_checkpoint_says_what_to_pass(tmp_path, monkeypatch):
+    monkeypatch.setattr(pfp_rl.study, "ASSETS", tmp_path)
+    with pytest.raises(FileNotFoundError, match="Pass --checkpoint CKPT"):
+        checkpoint_or_default(None, "planner")
+
+
+def test_fresh_data_matches_the_checkpoint_and_is_reused(shipped, tmp_path):
+    paths = data_or_fresh(None, str(shipped), tmp_path, episodes=1)
+    manifest = json.loads((tmp_path / "data" / "intersection" / MANIFEST).read_text())
+    assert paths == [str(tmp_path / "data" / "intersection")] and manifest["episodes"] == 1
+    assert tuple(manifest["image_size"]) == PFPConfig.preset("debug").data.image_size
+    assert data_or_fresh(None, str(shipped), tmp_path, episodes=1) == paths  # no second collection
+    assert data_or_fresh(["given"], str(shipped), tmp_path) == ["given"]
+
+
+@pytest.mark.slow
+def test_visualize_runs_with_no_arguments(shipped, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["visualize", "--sequences", "1", "--samples", "2", "--no-gif"]) == 0
+    assert (tmp_path / "pfp_pictures" / "sequence_0.png").stat().st_size > 0
+    assert "using the shipped model checkpoint" in capsys.readouterr().out
