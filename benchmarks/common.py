@@ -93,7 +93,8 @@ def interleaved(
     out = {}
     for name in names:
         s = sorted(samples[name])
-        q = statistics.quantiles(s, n=4) if len(s) >= 2 else [s[0]] * 3
+        # "inclusive": quartiles stay inside the samples (the default extrapolates below 0 for few repeats)
+        q = statistics.quantiles(s, n=4, method="inclusive") if len(s) >= 2 else [s[0]] * 3
         out[name] = Timing(median=statistics.median(s), q25=q[0], q75=q[2], minimum=s[0], repeats=len(s),
                            calls_per_repeat=inner[name])
     return out

@@ -50,6 +50,23 @@ def test_train_step_json(quick_results):
     assert {"median", "q25", "q75", "repeats"} <= set(r["timings"]["train_step"])
 
 
+def test_quartiles_stay_inside_the_samples(quick_results):
+    # Regression: statistics.quantiles' default method extrapolated negative times from 2 repeats.
+    for name in OURS:
+        text = (quick_results / f"{name}.json").read_text()
+        timings = [t for t in _walk(json.loads(text)) if isinstance(t, dict) and "q25" in t]
+        assert timings, name
+        for t in timings:
+            assert t["minimum"] <= t["q25"] <= t["median"] <= t["q75"], (name, t)
+
+
+def _walk(value):
+    yield value
+    children = value.values() if isinstance(value, dict) else value if isinstance(value, list) else ()
+    for child in children:
+        yield from _walk(child)
+
+
 def test_sampled_futures_json(quick_results):
     r = _load(quick_results, "sampled_futures")
     assert r["ks"] == [1, 4]
