@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--report", default=None,
                    help="Markdown report, JSON beside it (default docs/RESULTS.md, --quick: OUT/RESULTS.md)")
     p.add_argument("--preset", default=None, choices=PRESETS, help="model preset (default cpu, --quick: debug)")
-    p.add_argument("--steps", type=int, default=None, help="training steps per variant (default 400)")
+    p.add_argument("--steps", type=int, default=None, help="training steps per variant (default 500)")
     p.add_argument("--batch-size", type=int, default=None, help="sequences per step (default: the preset's)")
     p.add_argument("--episodes", type=int, default=None, help="training episodes per scenario (default 40)")
     p.add_argument("--test-episodes", type=int, default=None, help="test episodes per scenario (default 12)")
