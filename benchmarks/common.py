@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import statistics
 import sys
 import time
@@ -28,6 +26,8 @@ from typing import Any, Callable
 import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
+
+from pfp_rl.machine import machine_info
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
@@ -161,23 +161,6 @@ def base_parser(description: str, *, default_out: str) -> argparse.ArgumentParse
 
 def repeats_of(args: argparse.Namespace) -> int:
     return args.repeats if args.repeats is not None else (2 if args.quick else 7)
-
-
-def machine_info() -> dict[str, Any]:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "logical_cpus": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-    }
 
 
 def _jsonable(value: Any) -> Any:

@@ -24,7 +24,6 @@ import multiprocessing as mp
 import os
 import shutil
 from pathlib import Path
-from typing import Any
 
 import torch
 from tensordict import TensorDict

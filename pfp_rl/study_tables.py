@@ -21,7 +21,6 @@ from pfp_rl.study_variants import (
     PAPER_TABLE1,
     PAPER_TABLE2,
     PAPER_TABLE4,
-    TEMPORAL_LABELS,
     study_variants,
 )
 
