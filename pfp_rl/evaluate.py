@@ -72,17 +72,26 @@ def _or_nan(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor | No
     return distance(a, b, valid)
 
 
-def _distances(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE)."""
+def _per_image(target: dict[str, torch.Tensor], value) -> torch.Tensor:
+    """``value(task, i, j, valid)`` for every sequence i, horizon j and task: [B, N_f, 3].
+
+    NaN where an image has no valid pixel for the task (left out of the means).
+    """
     b, n_f = target["segmentation"].shape[:2]
-    out = torch.empty(b, n_f, len(TASKS))
+    out = torch.full((b, n_f, len(TASKS)), float("nan"))
     for i in range(b):
         for j in range(n_f):
             for k, task in enumerate(TASKS):
                 valid = target[f"{task}_valid"][i, j : j + 1]
-                out[i, j, k] = _or_nan(DDM_DISTANCES[task], pred[task][i, j : j + 1], target[task][i, j : j + 1],
-                                       valid)
+                if valid.any():
+                    out[i, j, k] = value(task, i, j, valid)
     return out
+
+
+def _distances(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE)."""
+    return _per_image(target, lambda task, i, j, valid: DDM_DISTANCES[task](
+        pred[task][i, j : j + 1], target[task][i, j : j + 1], valid))
 
 
 class _Accumulator:
@@ -256,18 +265,8 @@ def evaluate_checkpoint(
 
 def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
     """DDM per sequence, horizon and task: [B, N_f, 3]."""
-    b, n_f = target["segmentation"].shape[:2]
-    out = torch.empty(b, n_f, len(TASKS))
-    for i in range(b):
-        for j in range(n_f):
-            for k, task in enumerate(TASKS):
-                valid = target[f"{task}_valid"][i, j : j + 1]
-                if not valid.any():
-                    out[i, j, k] = float("nan")
-                    continue
-                out[i, j, k] = diversity_distance(samples[task][:, i, j : j + 1], target[task][i, j : j + 1],
-                                                  DDM_DISTANCES[task], valid=valid)
-    return out
+    return _per_image(target, lambda task, i, j, valid: diversity_distance(
+        samples[task][:, i, j : j + 1], target[task][i, j : j + 1], DDM_DISTANCES[task], valid=valid))
 
 
 def _nanmean(values: list[float]) -> float:
