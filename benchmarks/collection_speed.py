@@ -1,26 +1,40 @@
-"""Frames per second of expert collection with labels vs plain highway-env stepping.
+"""Benchmark 4: frames per second of expert collection with labels vs plain highway-env stepping.
 
-Both run in the same process on the same scenario, seeds and frame rate:
-  plain   — highway-env's own env (its default observation), stepped with a constant action;
-  labels  — our expert episode: expert ego, bird's-eye pixels, segmentation, depth, flow, through
-            the torchrl env and into the stored frame layout (what `pfp-rl collect` does per worker).
+Per scenario, both candidates run interleaved in one process on the same seeds and frame rate, each
+timed sample covering ``--frames`` frames (medians over repeats):
 
-Usage: python benchmarks/collection_speed.py [--scenario intersection] [--frames 200] [--size 64]
+* ``plain``: highway-env's own env with its default observation, stepped with a constant action;
+* ``labels``: our expert episode (:func:`pfp_rl.data.collect_episode`): expert ego, bird's-eye
+  pixels, segmentation, depth and flow through the torchrl env, into the stored frame layout
+  (what ``pfp-rl collect`` does per worker).
+
+Reported: frames/s of both and ``labels / plain`` (issue 3 asked for labels to cost < 30%).
+``--preset`` is unused (no model runs here); the image size is ``--size``.
+
+    python benchmarks/collection_speed.py
+    python benchmarks/collection_speed.py --quick
 """
 from __future__ import annotations
 
-import argparse
-import time
+import sys
 import warnings
+from pathlib import Path
+from typing import Any, Callable
 
 import gymnasium as gym
 import numpy as np
 
-from pfp_rl.data import collect_episode
-from pfp_rl.envs.scenarios import get_scenario
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks.common import base_parser, interleaved, parse, print_table, repeats_of, write_json  # noqa: E402
+from pfp_rl.data import collect_episode  # noqa: E402
+from pfp_rl.envs.scenarios import SCENARIOS, get_scenario  # noqa: E402
+
+DEFAULT_SCENARIOS = ("highway", "intersection", "roundabout")
 
 
-def plain_fps(scenario: str, frames: int, frame_rate: int) -> float:
+def plain_stepper(scenario: str, frames: int, frame_rate: int) -> Callable[[], int]:
+    """A callable stepping highway-env's own env ``frames`` times (resetting on episode ends)."""
     spec = get_scenario(scenario)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -31,40 +45,76 @@ def plain_fps(scenario: str, frames: int, frame_rate: int) -> float:
         _register_continuous_envs()
         env = gym.make(spec.env_id, config={"action": {"type": "ContinuousAction"}, "policy_frequency": frame_rate,
                                             **spec.config})
-    done, n, seed = True, 0, 0
-    start = time.perf_counter()
-    while n < frames:
-        if done:
-            env.reset(seed=seed)
-            seed += 1
-        *_, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
-        done = terminated or truncated
-        n += 1
-    return n / (time.perf_counter() - start)
+    state = {"done": True, "seed": 0}
+
+    def run() -> int:
+        for _ in range(frames):
+            if state["done"]:
+                env.reset(seed=state["seed"])
+                state["seed"] += 1
+            *_, terminated, truncated, _ = env.step(np.zeros(2, np.float32))
+            state["done"] = terminated or truncated
+        return frames
+
+    return run
 
 
-def labelled_fps(scenario: str, frames: int, frame_rate: int, size: int) -> float:
-    n, seed = 0, 0
-    start = time.perf_counter()
-    while n < frames:
-        n += collect_episode(scenario, seed, image_size=(size, size), frame_rate=frame_rate).shape[0]
-        seed += 1
-    return n / (time.perf_counter() - start)
+def labelled_collector(scenario: str, frames: int, frame_rate: int, size: int) -> Callable[[], int]:
+    """A callable collecting expert episodes with labels until ``frames`` frames are stored."""
+    state = {"seed": 0}
+
+    def run() -> int:
+        n = 0
+        while n < frames:
+            n += collect_episode(scenario, state["seed"], image_size=(size, size), frame_rate=frame_rate).shape[0]
+            state["seed"] += 1
+        return n
+
+    return run
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="intersection")
-    parser.add_argument("--frames", type=int, default=200)
-    parser.add_argument("--size", type=int, default=64)
-    parser.add_argument("--frame-rate", type=int, default=5)
-    args = parser.parse_args()
-    labelled_fps(args.scenario, 10, args.frame_rate, args.size)  # warm-up: imports, caches
-    plain = plain_fps(args.scenario, args.frames, args.frame_rate)
-    labels = labelled_fps(args.scenario, args.frames, args.frame_rate, args.size)
-    print(f"{args.scenario} at {args.frame_rate} Hz, {args.size}x{args.size}:")
-    print(f"  plain highway-env stepping : {plain:7.1f} frames/s")
-    print(f"  expert + labels (ours)     : {labels:7.1f} frames/s  ({100 * (1 - labels / plain):+.0f}% cost)")
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    parser = base_parser(__doc__.splitlines()[0], default_out="collection_speed.json")
+    parser.add_argument("--scenarios", nargs="+", default=None, choices=tuple(SCENARIOS),
+                        help=f"default {' '.join(DEFAULT_SCENARIOS)} (--quick: highway)")
+    parser.add_argument("--frames", type=int, default=None, help="frames per timed sample (default 100, --quick 10)")
+    parser.add_argument("--size", type=int, default=None, help="image size (default 64, --quick 32)")
+    parser.add_argument("--frame-rate", type=int, default=5, help="policy frequency, Hz")
+    args = parse(parser, argv)
+    repeats = repeats_of(args)
+    scenarios = args.scenarios or (["highway"] if args.quick else list(DEFAULT_SCENARIOS))
+    frames = args.frames or (10 if args.quick else 100)
+    size = args.size or (32 if args.quick else 64)
+    results: dict[str, Any] = {"frames_per_sample": frames, "image_size": size, "frame_rate": args.frame_rate,
+                               "per_scenario": {}}
+    rows = []
+    for scenario in scenarios:
+        fns = {"plain": plain_stepper(scenario, frames, args.frame_rate),
+               "labels": labelled_collector(scenario, frames, args.frame_rate, size)}
+        # A sample of the labelled collector can run past `frames` (whole episodes), so time per frame.
+        counted: dict[str, list[int]] = {name: [] for name in fns}
+
+        def counting(name: str) -> Callable[[], None]:
+            return lambda: counted[name].append(fns[name]())
+
+        timings = interleaved({name: counting(name) for name in fns}, repeats=repeats, min_time=0.0)
+        per_sample = {name: float(np.mean(counted[name])) for name in fns}
+        fps = {name: per_sample[name] / timings[name].median for name in fns}
+        results["per_scenario"][scenario] = {
+            "timings": timings, "frames_per_call": per_sample, "frames_per_s": fps,
+            "labels_over_plain": fps["labels"] / fps["plain"],
+        }
+        for name in fns:
+            rows.append({"scenario": scenario, "candidate": name, "frames/s": fps[name],
+                         "labels/plain": fps["labels"] / fps["plain"] if name == "labels" else ""})
+    ratios = [r["labels_over_plain"] for r in results["per_scenario"].values()]
+    results["goal"] = {"labels_cost_below": 0.3, "worst_labels_over_plain": min(ratios)}
+    results["goal_met"] = min(ratios) > 0.7
+    print_table(f"Collection at {args.frame_rate} Hz, {size}x{size}, {frames} frames per sample, {repeats} repeats "
+                "(medians)", rows)
+    path = write_json(args.out, benchmark="collection_speed", args=args, results=results)
+    print(f"\nwrote {path}")
+    return results
 
 
 if __name__ == "__main__":

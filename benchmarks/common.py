@@ -147,7 +147,7 @@ def conv_peak_fn(*, batch: int, in_channels: int, out_channels: int | None = Non
 
 
 def base_parser(description: str, *, default_out: str) -> argparse.ArgumentParser:
-    """The flags every benchmark takes: --preset, --repeats, --quick, --out."""
+    """The flags every benchmark takes: --preset, --repeats, --quick, --out, --threads."""
     parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--preset", default="cpu", choices=("debug", "cpu", "paper"),
                         help="model config preset (default: cpu)")
@@ -156,7 +156,17 @@ def base_parser(description: str, *, default_out: str) -> argparse.ArgumentParse
     parser.add_argument("--quick", action="store_true",
                         help="tiny sizes and 2 repeats: a smoke run, not a measurement")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR / default_out, help="JSON file to write")
+    parser.add_argument("--threads", type=int, default=None,
+                        help="torch.set_num_threads for the run (default: torch's; 1 on a shared machine)")
     return parser
+
+
+def parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """Parse a benchmark's flags and apply ``--threads``."""
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    return args
 
 
 def repeats_of(args: argparse.Namespace) -> int:

@@ -8,6 +8,9 @@ frame history is full):
 * ``imitation``: :class:`~pfp_rl.policies.ImitationPolicy` (perception, dynamics, control head);
 * ``planning_cem``: :class:`~pfp_rl.policies.PlanningPolicy` with its defaults (torchrl's CEMPlanner
   over PFPWorldModelEnv), on an action-conditioned model of the same preset;
+* ``planning_cem_small``: the same with a budget sized for real time on 1 CPU core
+  (:data:`SMALL_PLANNER`: 16 candidates, top 4, 2 iterations, horizon 5, i.e. 160 imagined
+  candidate-steps per decision instead of 64 x 10 x 3 = 1920);
 * ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
 
 Reported: milliseconds per decision, the fraction of the budget used, decisions per second.
@@ -26,7 +29,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import base_parser, interleaved, print_table, repeats_of, write_json  # noqa: E402
+from benchmarks.common import base_parser, interleaved, parse, print_table, repeats_of, write_json  # noqa: E402
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.envs.highway import make_highway_env  # noqa: E402
@@ -34,6 +37,7 @@ from pfp_rl.model import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 
 IS_INIT = "is_init"
+SMALL_PLANNER = dict(num_candidates=16, top_k=4, optim_steps=2, horizon=5)
 
 
 def planner_defaults() -> dict[str, Any]:
@@ -48,7 +52,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="decision_latency.json")
     parser.add_argument("--scenario", default="highway")
     parser.add_argument("--frame-rate", type=int, default=5, help="the env's policy frequency, Hz")
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     repeats = repeats_of(args)
     config = PFPConfig.preset(args.preset)
     env = make_highway_env(args.scenario, image_size=tuple(config.data.image_size), frame_rate=args.frame_rate)
@@ -62,9 +66,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.manual_seed(0)
     imitation = ImitationPolicy.for_env(build_model(config), env)
     planning_config = config.replace(future={"action_conditioning": True})
-    planning = PlanningPolicy(build_model(planning_config))
+    planning_model = build_model(planning_config)
+    planning = PlanningPolicy(planning_model)
+    planning_small = PlanningPolicy(planning_model, **SMALL_PLANNER)
     # Fill the frame histories (the first call of an episode repeats the first frame).
-    for policy in (imitation, planning):
+    for policy in (imitation, planning, planning_small):
         first = obs.clone()
         first.set(IS_INIT, torch.ones((), dtype=torch.bool))
         policy(first)
@@ -76,13 +82,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fns = {
         "imitation": lambda: imitation(obs.clone(False)),
         "planning_cem": lambda: planning(obs.clone(False)),
+        "planning_cem_small": lambda: planning_small(obs.clone(False)),
         "env_step": env_step,
     }
     timings = interleaved(fns, repeats=repeats, min_time=0.0)
     env.close() if hasattr(env, "close") else None
     results: dict[str, Any] = {
         "preset": args.preset, "scenario": args.scenario, "policy_frequency_hz": frame_rate,
-        "budget_s": budget, "planner": planner_defaults(), "timings": timings,
+        "budget_s": budget, "planner": planner_defaults(), "small_planner": SMALL_PLANNER, "timings": timings,
         "latency_s": {name: t.median for name, t in timings.items()},
         "of_budget": {name: t.median / budget for name, t in timings.items()},
         "real_time": {name: t.median < budget for name, t in timings.items() if name != "env_step"},
@@ -90,7 +97,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = [{"candidate": name, "ms": t.median * 1e3, "iqr_ms": (t.q75 - t.q25) * 1e3,
              "of_budget": t.median / budget, "decisions/s": 1 / t.median} for name, t in timings.items()]
     print_table(f"Decision latency, preset {args.preset!r}, {args.scenario} at {frame_rate:g} Hz (budget "
-                f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}", rows)
+                f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}, small {SMALL_PLANNER}", rows)
     path = write_json(args.out, benchmark="decision_latency", args=args, results=results)
     print(f"\nwrote {path}")
     return results

@@ -24,7 +24,7 @@ from tensordict.nn import InteractionType, set_interaction_type
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import base_parser, interleaved, print_table, repeats_of, write_json  # noqa: E402
+from benchmarks.common import base_parser, interleaved, parse, print_table, repeats_of, write_json  # noqa: E402
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.model import build_model  # noqa: E402
@@ -34,7 +34,7 @@ from pfp_rl.synthetic import random_batch  # noqa: E402
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="sampled_futures.json")
     parser.add_argument("--ks", type=int, nargs="+", default=None, help="numbers of futures (default 1 8 32)")
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     repeats = repeats_of(args)
     ks = args.ks or ([1, 4] if args.quick else [1, 8, 32])
     config = PFPConfig.preset(args.preset)

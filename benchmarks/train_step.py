@@ -5,15 +5,18 @@ CPU's FMA peak) and a 2D convolution, forward + backward, of the shape that carr
 step's convolution FLOPs (the peak *for convolutions like ours*; its channels-last variant too, the
 better of the two counts). FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode``
 (matmuls and convolutions, forward and backward), so FLOP/s of the step and of the peaks compare
-like with like. Goal of issue 7: the step at >= 50% of the conv peak.
+like with like. Goal of issue 7: the step at >= 50% of the conv peak. ``--compile`` adds the step
+with :func:`pfp_rl.compile.compile_model` (its compilation time is reported, not timed as a step).
 
     python benchmarks/train_step.py                 # cpu preset, 7 repeats
+    python benchmarks/train_step.py --compile       # + torch.compile (minutes of compiling on CPU)
     python benchmarks/train_step.py --quick --preset debug
 """
 from __future__ import annotations
 
 import collections
 import sys
+import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -29,20 +32,24 @@ from benchmarks.common import (  # noqa: E402
     interleaved,
     matmul_peak_fn,
     parameter_count,
+    parse,
     print_table,
     repeats_of,
     write_json,
 )
+from pfp_rl.compile import compile_model  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.losses import PFPLoss  # noqa: E402
 from pfp_rl.model import build_model  # noqa: E402
 from pfp_rl.synthetic import random_batch  # noqa: E402
 
 
-def make_step(config: PFPConfig, batch_size: int) -> tuple[Callable[[], Any], nn.Module]:
-    """A closure running one full optimisation step on a fixed random batch."""
+def make_step(config: PFPConfig, batch_size: int, *, compiled: bool = False) -> tuple[Callable[[], Any], nn.Module]:
+    """A closure running one full optimisation step on a fixed random batch (``compiled``: torch.compile'd networks)."""
     torch.manual_seed(config.train.seed)
     model = build_model(config)
+    if compiled:
+        compile_model(model)
     loss_fn = PFPLoss.from_config(model, config)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.train.lr)
     batch = random_batch(config, batch_size)
@@ -84,10 +91,9 @@ def dominant_conv_shape(step: Callable[[], Any], model: nn.Module) -> dict[str, 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="train_step.json")
     parser.add_argument("--batch-size", type=int, default=None, help="default: the preset's train.batch_size")
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time the step with pfp_rl.compile.compile_model (compiling takes minutes)")
+    args = parse(parser, argv)
     repeats = repeats_of(args)
     config = PFPConfig.preset(args.preset)
     batch_size = args.batch_size or (2 if args.quick else config.train.batch_size)
@@ -104,6 +110,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     flops = {name: count_flops(fn) for name, fn in candidates.items() if name != "train_step"}
     flops["train_step"] = step_flops
+    compile_s = None
+    if args.compile:
+        compiled_step, _ = make_step(config, batch_size, compiled=True)
+        start = time.perf_counter()
+        compiled_step()  # compiles
+        compile_s = time.perf_counter() - start
+        candidates["train_step_compiled"] = compiled_step
+        flops["train_step_compiled"] = step_flops
     timings = interleaved(candidates, repeats=repeats, warmup=1)
 
     rate = {name: flops[name] / timings[name].median for name in candidates}
@@ -120,6 +134,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "flop_per_s": rate,
         "matmul_peak_flop_per_s": rate["matmul_peak"],
         "conv_peak_flop_per_s": conv_peak,
+        "compile_s": compile_s,
     }
     rows = []
     for name in candidates:

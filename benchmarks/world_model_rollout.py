@@ -5,13 +5,16 @@ under ``torch.inference_mode``, each from an already reset state with random act
 
 * ``pfp_env``: ``PFPWorldModelEnv.rollout(H, auto_reset=False)`` (predictor step, the three
   decoders, the scene reward, done);
+* ``pfp_env_planner``: the env as :class:`~pfp_rl.policies.PlanningPolicy` builds it: segmentation
+  and flow decoded for the reward, not kept in the observation (``observe_predictions=False``);
 * ``pfp_direct``: the same modules called in a plain Python loop of H steps, no torchrl env layer;
 * ``dreamer_env``: torchrl's ``DreamerEnv`` with the default Dreamer sizes (``RSSMPrior`` 200/200/30,
   reward MLP 2 x 400, as ``torchrl.trainers.helpers.models.make_dreamer`` builds them);
 * ``dreamer_direct``: Dreamer's prior + reward in a plain loop.
 
 Reported: env steps per second (batch elements x steps / s), the env-layer overhead
-``env / direct`` of both (goal of issue 7: PFP under 1.5x at batch 64), and each model's parameters
+``env / direct`` of both (goal of issue 7: PFP under 1.5x at batch 64; the planner's env is compared
+with a direct loop decoding the same two heads), and each model's parameters
 and FLOPs per env step of one batch element.
 
     python benchmarks/world_model_rollout.py
@@ -34,6 +37,7 @@ from benchmarks.common import (  # noqa: E402
     count_flops,
     interleaved,
     parameter_count,
+    parse,
     print_table,
     repeats_of,
     write_json,
@@ -75,7 +79,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="world_model_rollout.json")
     parser.add_argument("--horizon", type=int, default=None, help="imagined steps H (default 15)")
     parser.add_argument("--batches", type=int, nargs="+", default=None, help="batch sizes (default 1 64)")
-    args = parser.parse_args(argv)
+    args = parse(parser, argv)
     repeats = repeats_of(args)
     horizon = args.horizon or (3 if args.quick else 15)
     batches = args.batches or ([1, 4] if args.quick else [1, 64])
@@ -83,6 +87,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.manual_seed(0)
     model = build_model(config).eval()
     env = PFPWorldModelEnv(model)
+    planner_env = PFPWorldModelEnv(model, outputs=("segmentation", "flow"), observe_predictions=False)
+    planner_imagination = planner_env.world_model[0].module
     step_module = env.world_model  # ImaginationStep -> SceneReward -> done, on tensors via TensorDict keys
     imagination, reward = step_module[0].module, step_module[1].module
     dreamer_env, prior, dreamer_reward = make_dreamer_env(config.future.action_dim)
@@ -101,7 +107,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     with torch.inference_mode():
         for batch in batches:
             context = random_batch(config, batch, frames=config.data.past_frames).select(keys.PIXELS)
-            state = env.reset(context)
+            state = env.reset(context.clone())
+            planner_state = planner_env.reset(context.clone())
             actions = torch.rand(horizon, batch, action_dim) * 2 - 1
             d_state = TensorDict(state=torch.zeros(batch, DREAMER_STATE), belief=torch.zeros(batch, DREAMER_BELIEF),
                                  batch_size=[batch])
@@ -113,9 +120,18 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             def pfp_direct() -> None:
                 hidden, latent = state.get(keys.HIDDEN), state.get(keys.LATENT)
                 for i in range(horizon):
-                    hidden, segmentation, *rest = imagination(hidden, latent, actions[i])
-                    flow = rest[-1] if "flow" in env.outputs else None
-                    reward(segmentation, flow) if flow is not None else reward(segmentation)
+                    hidden, segmentation, _, flow = imagination(hidden, latent, actions[i])
+                    reward(segmentation, flow)
+
+            def pfp_env_planner() -> None:
+                planner_env.rollout(horizon, tensordict=planner_state.clone(False), auto_reset=False,
+                                    break_when_any_done=False)
+
+            def pfp_direct_planner() -> None:
+                hidden, latent = planner_state.get(keys.HIDDEN), planner_state.get(keys.LATENT)
+                for i in range(horizon):
+                    hidden, segmentation, flow = planner_imagination(hidden, latent, actions[i])
+                    reward(segmentation, flow)
 
             def dreamer_env_rollout() -> None:
                 dreamer_env.rollout(horizon, tensordict=d_state.clone(False), auto_reset=False,
@@ -128,6 +144,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     dreamer_reward(s, b)
 
             fns: dict[str, Callable[[], Any]] = {"pfp_env": pfp_env, "pfp_direct": pfp_direct,
+                                                 "pfp_env_planner": pfp_env_planner,
+                                                 "pfp_direct_planner": pfp_direct_planner,
                                                  "dreamer_env": dreamer_env_rollout, "dreamer_direct": dreamer_direct}
             flops = {name: count_flops(fn) / (horizon * batch) for name, fn in fns.items()}
             timings = interleaved(fns, repeats=repeats)
@@ -137,15 +155,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                 "env_steps_per_s": steps_per_s,
                 "flops_per_step": flops,
                 "pfp_env_overhead": timings["pfp_env"].median / timings["pfp_direct"].median,
+                "pfp_planner_env_overhead": timings["pfp_env_planner"].median / timings["pfp_direct_planner"].median,
                 "dreamer_env_overhead": timings["dreamer_env"].median / timings["dreamer_direct"].median,
                 "pfp_vs_dreamer_time": timings["pfp_env"].median / timings["dreamer_env"].median,
             }
             results["per_batch"][str(batch)] = per
+            overhead = {"pfp_env": per["pfp_env_overhead"], "pfp_env_planner": per["pfp_planner_env_overhead"],
+                        "dreamer_env": per["dreamer_env_overhead"]}
             for name in fns:
                 rows.append({"batch": batch, "candidate": name, "ms/rollout": timings[name].median * 1e3,
                              "steps/s": steps_per_s[name], "MFLOP/step": flops[name] / 1e6,
-                             "env/direct": per["pfp_env_overhead"] if name == "pfp_env"
-                             else per["dreamer_env_overhead"] if name == "dreamer_env" else ""})
+                             "env/direct": overhead.get(name, "")})
     goal_batch = str(max(batches))
     results["goal"] = {"batch": int(goal_batch), "overhead_below": 1.5,
                        "overhead": results["per_batch"][goal_batch]["pfp_env_overhead"]}

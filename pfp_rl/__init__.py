@@ -15,6 +15,7 @@ _EXPORTS: dict[str, str] = {
     "PFPConfig": "pfp_rl.config",
     "build_model": "pfp_rl.model",
     "PFPModel": "pfp_rl.model",
+    "compile_model": "pfp_rl.compile",
     # losses and metrics
     "PFPLoss": "pfp_rl.losses",
     "ConditionalImitationLoss": "pfp_rl.losses",

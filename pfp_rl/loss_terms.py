@@ -43,8 +43,10 @@ def top_k_cross_entropy(logits: Tensor, target: Tensor, *, k_ratio: float, ignor
     n = labelled.sum(1)
     # float64 so that e.g. 0.1 * 30 does not round up to 4 kept pixels
     k = torch.ceil(n.double() * k_ratio - 1e-9).long()
-    hardest = torch.sort(ce.masked_fill(~labelled, float("-inf")), dim=1, descending=True).values
-    kept = torch.arange(ce.shape[1], device=ce.device) < k[:, None]
+    # topk of the largest k, not a full sort: 2.5x faster on CPU for 64x64 images (docs/PERFORMANCE.md)
+    k_max = int(k.max()) if k.numel() else 0
+    hardest = torch.topk(ce.masked_fill(~labelled, float("-inf")), k_max, dim=1).values
+    kept = torch.arange(k_max, device=ce.device) < k[:, None]
     return torch.where(kept, hardest, 0.0).sum(1) / k.clamp_min(1)
 
 

@@ -257,7 +257,7 @@ class PlanningPolicy(_HistoryPolicy):
             raise ValueError(f"Unknown latent mode {latent!r}; expected 'mean' or 'sample'.")
         if not 1 <= top_k <= num_candidates:
             raise ValueError(f"top_k must be in [1, num_candidates={num_candidates}], got {top_k}.")
-        self.world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation", "flow"))
+        self.world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation", "flow"), observe_predictions=False)
         horizon = horizon or model.config.data.future_frames
         common = dict(planning_horizon=horizon, optim_steps=optim_steps, num_candidates=num_candidates, top_k=top_k)
         if planner == "cem":

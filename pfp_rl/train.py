@@ -40,6 +40,7 @@ from pfp_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from pfp_rl.compile import compile_model
 from pfp_rl.config import PFPConfig
 from pfp_rl.distributed import (
     DistInfo,
@@ -185,6 +186,7 @@ def train(
     progress: bool = True,
     tensorboard: bool | None = None,
     eval_sequences: int = 16,
+    compile: bool = False,
 ) -> TrainResult:
     """Train ``config``'s model and write checkpoints, logs and a summary under ``out``.
 
@@ -203,6 +205,9 @@ def train(
         progress: show a progress bar with the current losses (rank 0).
         tensorboard: also log to TensorBoard; default: when it is installed.
         eval_sequences: held-out sequences of the periodic evaluation.
+        compile: ``torch.compile`` the networks (:func:`pfp_rl.compile.compile_model`) before the
+            main training loop. Opt-in: on 1 CPU core it gave ~1.1x per step after minutes of
+            compilation (docs/PERFORMANCE.md).
 
     Raises:
         TrainingDiverged: the loss or gradient became NaN/inf; the last good checkpoint is kept.
@@ -213,7 +218,7 @@ def train(
     try:
         return _train(config, info, sample=sample, eval_batches=eval_batches, data=data, eval_data=eval_data,
                       out=Path(out), resume=resume, time_budget_s=time_budget_s, progress=progress,
-                      tensorboard=tensorboard, eval_sequences=eval_sequences)
+                      tensorboard=tensorboard, eval_sequences=eval_sequences, compile=compile)
     finally:
         close_distributed(info)
 
@@ -245,7 +250,7 @@ def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_
 
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
-           eval_sequences: int) -> TrainResult:
+           eval_sequences: int, compile: bool) -> TrainResult:
     tc, device, main = config.train, info.device, info.is_main
     ckpt_path = out / "checkpoints" / "latest.pt"
     if info.distributed:
@@ -291,6 +296,8 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
                 dist.broadcast(tensor, src=0)
         frozen = True
 
+    if compile:
+        compile_model(model)
     loss_fn = PFPLoss.from_config(model, config).to(device)
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=tc.lr)

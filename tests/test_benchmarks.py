@@ -16,7 +16,7 @@ from pfp_rl.model import build_model
 from pfp_rl.synthetic import random_batch
 
 ROOT = Path(__file__).resolve().parent.parent
-OURS = ("train_step", "sampled_futures", "world_model_rollout", "decision_latency")
+OURS = ("train_step", "sampled_futures", "world_model_rollout", "decision_latency", "collection_speed")
 
 
 @pytest.fixture(scope="module")
@@ -82,17 +82,29 @@ def test_world_model_rollout_json(quick_results):
     assert r["horizon"] == 3
     for batch in ("1", "4"):
         per = r["per_batch"][batch]
-        assert set(per["timings"]) == {"pfp_env", "pfp_direct", "dreamer_env", "dreamer_direct"}
-        assert per["pfp_env_overhead"] > 0 and per["dreamer_env_overhead"] > 0
+        assert set(per["timings"]) == {"pfp_env", "pfp_direct", "pfp_env_planner", "pfp_direct_planner",
+                                       "dreamer_env", "dreamer_direct"}
+        assert per["pfp_env_overhead"] > 0 and per["dreamer_env_overhead"] > 0 and per["pfp_planner_env_overhead"] > 0
+        assert per["flops_per_step"]["pfp_env_planner"] < per["flops_per_step"]["pfp_env"]  # no depth head
         assert per["flops_per_step"]["pfp_env"] > 0 and per["flops_per_step"]["dreamer_env"] > 0
     assert r["parameters"]["dreamer_per_step_modules"] > 0
 
 
 def test_decision_latency_json(quick_results):
     r = _load(quick_results, "decision_latency")
-    assert set(r["latency_s"]) == {"imitation", "planning_cem", "env_step"}
+    assert set(r["latency_s"]) == {"imitation", "planning_cem", "planning_cem_small", "env_step"}
+    assert r["small_planner"]["num_candidates"] < r["planner"]["num_candidates"]
     assert r["budget_s"] == pytest.approx(1 / r["policy_frequency_hz"])
     assert r["planner"]["planner"] == "cem"
+
+
+def test_collection_speed_json(quick_results):
+    r = _load(quick_results, "collection_speed")
+    per = r["per_scenario"]["highway"]
+    assert set(per["frames_per_s"]) == {"plain", "labels"} and min(per["frames_per_s"].values()) > 0
+    assert per["frames_per_call"]["labels"] >= r["frames_per_sample"]
+    assert per["labels_over_plain"] == pytest.approx(per["frames_per_s"]["labels"] / per["frames_per_s"]["plain"])
+    assert "goal_met" in r
 
 
 def test_summary_json(quick_results):

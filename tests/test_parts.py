@@ -130,3 +130,17 @@ def test_control_head_selects_command_branch():
         head(z, torch.tensor([0, 1, 3, 0]))
     with pytest.raises(ValueError, match="batch shape"):
         head(z, torch.tensor([0, 1]))
+
+
+def test_decoders_decode_named_heads_like_forward() -> None:
+    torch.manual_seed(0)
+    decoders = FutureDecoders(12, num_classes=6, channels=(8, 8, 4), output_size=(32, 32)).eval()
+    g = torch.randn(2, 3, 12, 8, 8)
+    segmentation, depth, flow = decoders(g)
+    seg_only, flow_only = decoders.decode(g, ("segmentation", "flow"))
+    torch.testing.assert_close(seg_only, segmentation)
+    torch.testing.assert_close(flow_only, flow)
+    (depth_only,) = decoders.decode(g, ("depth",))
+    torch.testing.assert_close(depth_only, depth)
+    with pytest.raises(ValueError, match="Unknown decoder heads"):
+        decoders.decode(g, ("semantics",))

@@ -5,12 +5,13 @@ from collections import Counter
 
 import pytest
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, TEMPORAL_MODELS
 from pfp_rl.models.dynamics import Dynamics
 from pfp_rl.models.layers import ResidualBlock2d
-from pfp_rl.models.temporal import TemporalBlock, make_temporal_layer
+from pfp_rl.models.temporal import FrameConv3d, TemporalBlock, _causal_time_mean, _GlobalContext, make_temporal_layer
 
 N, C, S, H, W = 2, 8, 5, 8, 8
 # Frames each single layer sees with kernel (k_t, 3, 3); None: the recurrent ConvGRU sees all the past.
@@ -160,3 +161,46 @@ def test_dynamics_wrong_ndim() -> None:
 def test_dynamics_needs_a_layer() -> None:
     with pytest.raises(ValueError, match=r"at least one temporal layer, got channels=\(\)"):
         Dynamics(C, ())
+
+
+@pytest.mark.parametrize("kernel", [(1, 1, 1), (2, 3, 3), (2, 1, 3), (3, 3, 1), (1, 3, 3)])
+@pytest.mark.parametrize("channels_last", [False, True])
+def test_frame_conv3d_equals_conv3d(kernel: tuple[int, int, int], channels_last: bool) -> None:
+    torch.manual_seed(0)
+    conv = FrameConv3d(5, 7, kernel)
+    x = torch.randn(2, 5, 4 + kernel[0] - 1, 6, 8)
+    if channels_last:
+        x = x.to(memory_format=torch.channels_last_3d)
+    x.requires_grad_(True)
+    ours = conv(x)
+    reference = F.conv3d(x, conv.weight, padding=conv.padding)
+    assert ours.shape == (2, 7, 4, 6, 8)
+    torch.testing.assert_close(ours, reference, rtol=1e-5, atol=1e-5)
+    grad_ours = torch.autograd.grad(ours.square().sum(), (x, conv.weight))
+    grad_ref = torch.autograd.grad(reference.square().sum(), (x, conv.weight))
+    for a, b in zip(grad_ours, grad_ref):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_causal_time_mean_by_hand() -> None:
+    x = torch.tensor([1.0, 3.0, 5.0, 7.0]).view(1, 1, 4, 1, 1)
+    # kt = 2: frame 0 alone, then pairs; kt = 3: growing window up to 3 frames
+    assert _causal_time_mean(x, 2).flatten().tolist() == [1.0, 2.0, 4.0, 6.0]
+    assert _causal_time_mean(x, 3).flatten().tolist() == [1.0, 2.0, 3.0, 5.0]
+    assert _causal_time_mean(x, 1).flatten().tolist() == [1.0, 3.0, 5.0, 7.0]
+
+
+def test_global_context_matches_3d_pooling_and_trilinear_upsampling() -> None:
+    """The per-frame 2D ops give the values of the paper's 3D pooling / upsampling formulation."""
+    torch.manual_seed(0)
+    head = _GlobalContext(6, 4, kt=2).eval()
+    x = torch.randn(2, 6, 5, 8, 8).to(memory_format=torch.channels_last_3d)
+    s, h, w = x.shape[2:]
+    expected = []
+    for size, conv in zip((1, 2, 4), head.convs):
+        pooled = F.adaptive_avg_pool3d(x, (s, size, size))
+        shifted = torch.cat([pooled[:, :, :1], pooled[:, :, :-1]], dim=2)
+        count = torch.tensor([1.0, 2, 2, 2, 2]).view(s, 1, 1)
+        mean = (pooled + torch.where(torch.arange(s).view(s, 1, 1) > 0, shifted, 0.0)) / count
+        expected.append(F.interpolate(conv(mean), size=(s, h, w), mode="trilinear", align_corners=False))
+    torch.testing.assert_close(head(x), torch.cat(expected, dim=1), rtol=1e-5, atol=1e-5)

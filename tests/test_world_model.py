@@ -209,3 +209,19 @@ def test_collision_risk_is_kept_in_the_observation(model):
     out = _rollout(env, env.reset(_context()), 2, torch.zeros(2))
     risk = out["next", COLLISION_RISK]
     assert risk.shape == (2, 1) and bool(((risk >= 0) & (risk <= 1)).all())
+
+
+def test_without_observed_predictions_the_rewards_are_the_same(model):
+    full = PFPWorldModelEnv(model, outputs=("segmentation", "flow"))
+    lean = PFPWorldModelEnv(model, outputs=("segmentation", "flow"), observe_predictions=False, context=_context())
+    check_env_specs(lean)
+    context = _context(2)
+    context[keys.LATENT] = torch.randn(2, CFG.distribution.latent_dim)
+    action = torch.tensor([0.5, -0.2])
+    a = _rollout(full, full.reset(context.clone()), 3, action)  # torchrl's reset updates its input
+    b = _rollout(lean, lean.reset(context.clone()), 3, action)
+    assert keys.PREDICTION in a["next"].keys() and keys.PREDICTION not in b["next"].keys()
+    assert keys.PREDICTION not in b.keys()
+    torch.testing.assert_close(a["next", keys.REWARD], b["next", keys.REWARD])
+    torch.testing.assert_close(a["next", keys.HIDDEN], b["next", keys.HIDDEN])
+    torch.testing.assert_close(a["next", COLLISION_RISK], b["next", COLLISION_RISK])

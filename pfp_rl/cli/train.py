@@ -81,6 +81,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=None,
                    help="torch threads per process (default: torch's; 1 is safest on a shared machine)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument("--compile", action="store_true",
+                   help="torch.compile the networks (opt-in: ~1.1x per step on CPU after minutes of compiling)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -95,7 +97,8 @@ def run(args: argparse.Namespace) -> int:
         config = build_config(args)
         result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
                        resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
-                       time_budget_s=None if args.time_budget is None else 60 * args.time_budget)
+                       time_budget_s=None if args.time_budget is None else 60 * args.time_budget,
+                       compile=args.compile)
     except TrainingDiverged as err:
         print(f"pfp-rl train: training diverged: {err}", file=sys.stderr)
         return 3

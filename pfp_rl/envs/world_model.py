@@ -14,7 +14,8 @@ any leading batch dims, as torchrl's planners need (they add a candidate dim and
   predictor one step; the observation carries the recurrent state ``"hidden"`` [*, D, C_d, h, w],
   the ``"latent"`` and the decoded predictions ``("prediction", "segmentation" | "depth" | "flow")``
   [*, K, H, W] / [*, 1, H, W] / [*, 2, H, W] (logits, metres, pixels). At reset nothing has been
-  imagined yet: the predictions are zeros.
+  imagined yet: the predictions are zeros. With ``observe_predictions=False`` (what planners use)
+  the predictions only feed the reward and are left out of the observation.
 * **reward and done** come from the predicted scene, see :class:`SceneReward`.
 
 Examples:
@@ -152,7 +153,7 @@ class ImaginationStep(nn.Module):
 
     def forward(self, hidden: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None):
         g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
-        return (hidden, *(getattr(self.decoders, name)(g) for name in self.outputs))
+        return (hidden, *self.decoders.decode(g, self.outputs))
 
 
 def _as_context(context: TensorDictBase | Mapping | None) -> TensorDictBase | None:
@@ -179,12 +180,16 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             (1 m/px). Pass the one of the view you drive in: ``SceneReward.from_bev_spec(env.session.spec)``.
         outputs: which predictions to decode (a subset of :data:`PREDICTIONS`); planners need only
             "segmentation" and "flow" for the default reward, and decoding is most of a step's cost.
+        observe_predictions: keep the decoded predictions in the observation (pictures, drive
+            metrics). With False they feed the reward and are dropped, so a rollout does not copy
+            [*, H, C, H, W] maps: planners read only the reward (:class:`~pfp_rl.policies.PlanningPolicy`
+            sets False; docs/PERFORMANCE.md has the measured gain).
         device: defaults to the model's.
     """
 
     def __init__(self, model: PFPModel, *, context: TensorDictBase | Mapping | None = None,
                  reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
-                 device: torch.device | str | None = None) -> None:
+                 observe_predictions: bool = True, device: torch.device | str | None = None) -> None:
         if not isinstance(model, PFPModel):
             raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.model.build_model, got {type(model).__name__}.")
         unknown = [o for o in outputs if o not in PREDICTIONS]
@@ -208,7 +213,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             _DoneFromTerminated(),
         )
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
-        self.config, self.outputs = cfg, outputs
+        self.config, self.outputs, self.observe_predictions = cfg, outputs, bool(observe_predictions)
         self.reward_module = reward
         self._encoder = self._build_encoder(model)
         self._predictor = parts["predictor"]
@@ -234,15 +239,14 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         h, w = cfg.data.image_size
         fh, fw = cfg.feature_size
         channels = {"segmentation": cfg.data.num_classes, "depth": 1, "flow": 2}
-        self.observation_spec = Composite(
-            {
-                keys.HIDDEN: Unbounded((cfg.future.layers, cfg.dynamics.out_channels, fh, fw)),
-                keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
-                keys.PREDICTION: Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs}),
-                IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (COLLISION_RISK, OFF_ROAD_MASS, PROGRESS)}),
-            },
-            device=self.device,
-        )
+        observation = {
+            keys.HIDDEN: Unbounded((cfg.future.layers, cfg.dynamics.out_channels, fh, fw)),
+            keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
+            IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (COLLISION_RISK, OFF_ROAD_MASS, PROGRESS)}),
+        }
+        if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
+            observation[keys.PREDICTION] = Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs})
+        self.observation_spec = Composite(observation, device=self.device)
         self.action_spec = Bounded(-1.0, 1.0, (cfg.future.action_dim,), device=self.device)
         self.reward_spec = Unbounded((1,), device=self.device)
         self.done_spec = Composite(

@@ -92,10 +92,27 @@ class FutureDecoders(nn.Module):
         )
         self.flow = Decoder(in_channels, 2, channels=channels, output_size=output_size)
 
+    HEADS: tuple[str, ...] = ("segmentation", "depth", "flow")
+
     def forward(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.decode(g, self.HEADS)
+
+    def decode(self, g: torch.Tensor, heads: tuple[str, ...]) -> tuple[torch.Tensor, ...]:
+        """Only the named heads (a subset of :attr:`HEADS`, in that order), sharing one upsampling.
+
+        Shapes:
+            g: [*, C_d, h, w] -> one [*, C_head, H, W] per name in ``heads``
+        """
+        unknown = [h for h in heads if h not in self.HEADS]
+        if unknown:
+            raise ValueError(f"Unknown decoder heads {unknown}; expected some of {self.HEADS}.")
         x, lead = flatten_batch(g, 3)
-        x = _upsample2(to_channels_last(x))  # shared by the three heads
-        segmentation = self.segmentation.decode_upsampled(x)
-        depth = self.depth[1](self.depth[0].decode_upsampled(x))
-        flow = self.flow.decode_upsampled(x)
-        return tuple(unflatten_batch(y, lead) for y in (segmentation, depth, flow))
+        x = _upsample2(to_channels_last(x))  # shared by the heads
+        outputs = []
+        for name in heads:
+            if name == "depth":
+                y = self.depth[1](self.depth[0].decode_upsampled(x))
+            else:
+                y = getattr(self, name).decode_upsampled(x)
+            outputs.append(unflatten_batch(y, lead))
+        return tuple(outputs)

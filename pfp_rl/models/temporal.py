@@ -24,6 +24,7 @@ from pfp_rl.models.layers import ResidualBlock2d, flatten_batch, unflatten_batch
 
 __all__ = [
     "CausalConv3d",
+    "FrameConv3d",
     "TemporalBlock",
     "ResidualConv3d",
     "ConvGRUTemporal",
@@ -50,8 +51,39 @@ def _hidden(in_channels: int) -> int:
     return max(1, in_channels // 2)
 
 
+class FrameConv3d(nn.Conv3d):
+    """An ``nn.Conv3d`` with stride 1 and padding ``(0, k_h // 2, k_w // 2)``, run as one 2D convolution.
+
+    Each output frame is a 2D convolution of its ``k_t`` input frames stacked along the channels, with
+    the weight reshaped to match, so the values (and the parameters, and checkpoints) are those of
+    the 3D convolution. oneDNN's CPU kernels run our narrow (16-64 channel) 2D convolutions several
+    times faster than the same 3D ones, forward and backward (docs/PERFORMANCE.md). With a
+    ``channels_last_3d`` input the reshapes are views.
+
+    Shapes:
+        [N, C_in, S + k_t - 1, H, W] -> [N, C_out, S, H, W]
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel: Kernel, *, bias: bool = False) -> None:
+        _check_kernel(kernel)
+        super().__init__(in_channels, out_channels, kernel, padding=(0, kernel[1] // 2, kernel[2] // 2), bias=bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        kt, kh, kw = self.kernel_size
+        n, c, frames_in, h, w = x.shape
+        s = frames_in - kt + 1
+        frames = x.transpose(1, 2)  # [N, S + k_t - 1, C, H, W]
+        if kt > 1:  # window i of output frame j is input frame j + i: stack the k_t windows on the channels
+            frames = torch.cat([frames[:, i:i + s] for i in range(kt)], dim=2)
+        weight = self.weight.transpose(1, 2).reshape(self.out_channels, kt * c, kh, kw)
+        y = F.conv2d(frames.reshape(n * s, kt * c, h, w), weight, self.bias, padding=self.padding[1:])
+        return y.reshape(n, s, self.out_channels, h, w).transpose(1, 2)
+
+
 class CausalConv3d(nn.Sequential):
     """``Conv3d -> BatchNorm3d [-> ReLU]``, zero padded ``k_t - 1`` frames on the left in time only.
+
+    The convolution is a :class:`FrameConv3d` (an ``nn.Conv3d`` run as a 2D convolution).
 
     Args:
         in_channels: C_in.
@@ -66,10 +98,10 @@ class CausalConv3d(nn.Sequential):
     def __init__(self, in_channels: int, out_channels: int, kernel: Kernel = (2, 3, 3), *,
                  activation: bool = True) -> None:
         _check_kernel(kernel)
-        kt, kh, kw = kernel
+        kt = kernel[0]
         layers: list[nn.Module] = [
-            nn.ConstantPad3d((kw // 2, kw // 2, kh // 2, kh // 2, kt - 1, 0), 0.0),
-            nn.Conv3d(in_channels, out_channels, kernel, bias=False),
+            nn.ConstantPad3d((0, 0, 0, 0, kt - 1, 0), 0.0) if kt > 1 else nn.Identity(),
+            FrameConv3d(in_channels, out_channels, kernel),
             nn.BatchNorm3d(out_channels),
         ]
         if activation:
@@ -88,12 +120,26 @@ def _causal_time_mean(x: torch.Tensor, kt: int) -> torch.Tensor:
     """Mean over each frame and its ``kt - 1`` predecessors, ``[N, C, S, H, W] -> same``.
 
     Frames before the sequence start are left out of the mean rather than counted as zeros, so the
-    first frames' context is not dimmed.
+    first frames' context is not dimmed. Shifted sums, not ``avg_pool3d``: the maps are pooled to at
+    most 4x4 here, where a pooling kernel costs more in overhead than the additions.
     """
     s = x.shape[2]
-    total = F.avg_pool3d(F.pad(x, (0, 0, 0, 0, kt - 1, 0)), (kt, 1, 1), stride=1) * kt
+    total = x.clone()
+    for lag in range(1, min(kt, s)):
+        total[:, :, lag:] += x[:, :, :-lag]
     count = torch.arange(1, s + 1, device=x.device, dtype=x.dtype).clamp(max=kt)
     return total / count.view(s, 1, 1)
+
+
+def _per_frame(fn, x: torch.Tensor) -> torch.Tensor:
+    """Apply a 2D op ``fn`` ([N', C, H, W] -> [N', C', H', W']) to every frame of ``[N, C, S, H, W]``.
+
+    On a ``channels_last_3d`` input the frames are a channels-last 2D view, no copy, and 2D pooling
+    and interpolation kernels are faster than their 3D versions on these small maps.
+    """
+    n, c, s, h, w = x.shape
+    y = fn(x.transpose(1, 2).reshape(n * s, c, h, w))
+    return y.reshape(n, s, *y.shape[1:]).transpose(1, 2)
 
 
 class _GlobalContext(nn.Module):
@@ -117,16 +163,15 @@ class _GlobalContext(nn.Module):
         s, h, w = x.shape[2:]
         out = []
         for size, conv in zip(POOL_SIZES, self.convs):
-            pooled = _causal_time_mean(F.adaptive_avg_pool3d(x, (s, size, size)), self.kt)
+            pooled = _causal_time_mean(_per_frame(lambda f: F.adaptive_avg_pool2d(f, size), x), self.kt)
             # The paper's order (Fig. 3): pool -> 1x1x1 conv -> bilinear upsampling to (H, W); the conv
-            # runs on the pooled map, which is cheaper. "trilinear" to an unchanged S is exactly
-            # per-frame bilinear (align_corners=False maps each frame onto itself).
-            # From a 1x1 map, bilinear upsampling is a broadcast: expand instead (same values, no kernel).
+            # runs on the pooled map, which is cheaper. From a 1x1 map, bilinear upsampling is a
+            # broadcast: expand instead (same values, no kernel).
             up = conv(pooled)
             if size == 1:
                 up = up.expand(-1, -1, s, h, w)
             else:
-                up = F.interpolate(up, size=(s, h, w), mode="trilinear", align_corners=False)
+                up = _per_frame(lambda f: F.interpolate(f, size=(h, w), mode="bilinear", align_corners=False), up)
             out.append(up)
         return torch.cat(out, dim=1)
 
