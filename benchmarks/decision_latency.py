@@ -9,7 +9,7 @@ frame history is full):
 * ``planning_cem``: :class:`~pfp_rl.policies.PlanningPolicy` with its defaults (torchrl's CEMPlanner
   over PFPWorldModelEnv), on an action-conditioned model of the same preset;
 * ``planning_cem_small``: the same with a budget sized for real time on 1 CPU core
-  (:data:`SMALL_PLANNER`: 16 candidates, top 4, 2 iterations, horizon 5, i.e. 160 imagined
+  (:data:`SMALL_PLANNER`: 12 candidates, top 3, 2 iterations, horizon 5, i.e. 120 imagined
   candidate-steps per decision instead of 64 x 10 x 3 = 1920);
 * ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
 
@@ -37,7 +37,7 @@ from pfp_rl.model import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 
 IS_INIT = "is_init"
-SMALL_PLANNER = dict(num_candidates=16, top_k=4, optim_steps=2, horizon=5)
+SMALL_PLANNER = dict(num_candidates=12, top_k=3, optim_steps=2, horizon=5)
 
 
 def planner_defaults() -> dict[str, Any]:

@@ -29,14 +29,14 @@ from tensordict.nn import InteractionType, set_interaction_type
 
 from pfp_rl import keys
 from pfp_rl.metrics import (
-    DDM_DISTANCES,
+    PER_IMAGE_DISTANCES,
     balanced_control_mae,
     differential_entropy,
-    diversity_distance,
-    epe,
+    diversity_distance_per_image,
+    epe_per_image,
     iou,
     m_perception,
-    silog,
+    silog_per_image,
 )
 from pfp_rl.model import PFPModel
 
@@ -65,33 +65,16 @@ def repeat_frame(batch: TensorDictBase, *, present_index: int, future_frames: in
             "flow": rep(batch.get(keys.FLOW)[:, t])}
 
 
-def _or_nan(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
-    """``distance(a, b, valid)``, NaN for an image without a single valid pixel (left out of means)."""
-    if valid is not None and not valid.any():
-        return torch.tensor(float("nan"))
-    return distance(a, b, valid)
-
-
-def _per_image(target: dict[str, torch.Tensor], value) -> torch.Tensor:
-    """``value(task, i, j, valid)`` for every sequence i, horizon j and task: [B, N_f, 3].
-
-    NaN where an image has no valid pixel for the task (left out of the means).
-    """
-    b, n_f = target["segmentation"].shape[:2]
-    out = torch.full((b, n_f, len(TASKS)), float("nan"))
-    for i in range(b):
-        for j in range(n_f):
-            for k, task in enumerate(TASKS):
-                valid = target[f"{task}_valid"][i, j : j + 1]
-                if valid.any():
-                    out[i, j, k] = value(task, i, j, valid)
-    return out
+def _per_image(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """A per-image distance on [B, N_f, ...] tensors (images folded into one batch dim): [B, N_f]."""
+    b_, n_f = b.shape[:2]
+    return distance(a.flatten(0, 1), b.flatten(0, 1), valid.flatten(0, 1)).view(b_, n_f)
 
 
 def _distances(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
-    """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE)."""
-    return _per_image(target, lambda task, i, j, valid: DDM_DISTANCES[task](
-        pred[task][i, j : j + 1], target[task][i, j : j + 1], valid))
+    """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE); NaN without valid pixels."""
+    return torch.stack([_per_image(PER_IMAGE_DISTANCES[task], pred[task], target[task], target[f"{task}_valid"])
+                        for task in TASKS], -1)
 
 
 class _Accumulator:
@@ -104,16 +87,8 @@ class _Accumulator:
 
     def add(self, pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> None:
         self.labels.append(pred["segmentation"].to(torch.uint8))
-        b, n_f = pred["segmentation"].shape[:2]
-        d = torch.empty(b, n_f)
-        f = torch.empty(b, n_f)
-        for i in range(b):
-            for j in range(n_f):
-                d[i, j] = _or_nan(silog, pred["depth"][i, j], target["depth"][i, j], target["depth_valid"][i, j])
-                f[i, j] = _or_nan(epe, pred["flow"][i, j : j + 1], target["flow"][i, j : j + 1],
-                                  target["flow_valid"][i, j : j + 1])
-        self.depth.append(d)
-        self.flow.append(f)
+        self.depth.append(_per_image(silog_per_image, pred["depth"], target["depth"], target["depth_valid"]))
+        self.flow.append(_per_image(epe_per_image, pred["flow"], target["flow"], target["flow_valid"]))
 
     def per_horizon(self, seg_target: torch.Tensor, num_classes: int) -> dict[str, list[float]]:
         labels = torch.cat(self.labels)
@@ -265,8 +240,13 @@ def evaluate_checkpoint(
 
 def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
     """DDM per sequence, horizon and task: [B, N_f, 3]."""
-    return _per_image(target, lambda task, i, j, valid: diversity_distance(
-        samples[task][:, i, j : j + 1], target[task][i, j : j + 1], DDM_DISTANCES[task], valid=valid))
+    out = []
+    for task in TASKS:
+        b, n_f = target[task].shape[:2]
+        ddm = diversity_distance_per_image(samples[task].flatten(1, 2), target[task].flatten(0, 1),
+                                           PER_IMAGE_DISTANCES[task], valid=target[f"{task}_valid"].flatten(0, 1))
+        out.append(ddm.view(b, n_f))
+    return torch.stack(out, -1)
 
 
 def _nanmean(values: list[float]) -> float:

@@ -4,6 +4,9 @@
   unified improvement over a baseline, :func:`m_perception`;
 - diversity of sampled futures: :func:`diversity_distance` (DDM) with the distances of
   ``DDM_DISTANCES``;
+- the same per image of a batch in one call (NaN for an image without valid pixels), what the
+  evaluation uses: :func:`silog_per_image`, :func:`epe_per_image`,
+  :func:`segmentation_distance_per_image`, :func:`diversity_distance_per_image`;
 - control: :func:`balanced_control_mae`;
 - uncertainty: :func:`differential_entropy` of the present distribution and :func:`auroc`, to
   check that entropy flags unusual scenes.
@@ -30,6 +33,11 @@ __all__ = [
     "segmentation_distance",
     "diversity_distance",
     "DDM_DISTANCES",
+    "silog_per_image",
+    "epe_per_image",
+    "segmentation_distance_per_image",
+    "diversity_distance_per_image",
+    "PER_IMAGE_DISTANCES",
     "balanced_control_mae",
     "differential_entropy",
     "auroc",
@@ -153,6 +161,69 @@ DDM_DISTANCES: dict[str, Callable[[Tensor, Tensor, Tensor | None], Tensor]] = {
 """The paper's distance d of each task: 1 - IoU, SILog, EPE, called as ``d(a, b, valid)``."""
 
 
+def _masked_mean(values: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """Mean of each row of ``values`` [N, P] over ``mask`` [N, P], and the row counts (0 -> NaN mean)."""
+    n = mask.sum(1)
+    total = torch.where(mask, values, torch.zeros((), dtype=values.dtype, device=values.device)).sum(1)
+    return total / n, n
+
+
+def silog_per_image(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """:func:`silog` of every image of a batch at once; NaN for an image without valid pixels.
+
+    Shapes:
+        pred, target [N, *] float, valid broadcastable to target -> [N]
+    """
+    mask = valid.bool().expand_as(target).flatten(1)
+    one = torch.ones((), dtype=pred.dtype, device=pred.device)
+    r = torch.log(torch.where(mask, pred.flatten(1), one)) - torch.log(torch.where(mask, target.flatten(1), one))
+    mean, n = _masked_mean(r, mask)
+    square, _ = _masked_mean(r.square(), mask)
+    return torch.where(n > 0, (square - mean.square()).clamp_min(0).sqrt(), float("nan"))
+
+
+def epe_per_image(pred: Tensor, target: Tensor, valid: Tensor) -> Tensor:
+    """:func:`epe` of every image of a batch at once; NaN for an image without valid pixels.
+
+    Shapes:
+        pred, target [N, 2, H, W] float, valid [N, 1, H, W] bool -> [N]
+    """
+    error = torch.linalg.vector_norm(pred - target, dim=-3).flatten(1)
+    mean, n = _masked_mean(error, valid.bool().squeeze(-3).expand(*pred.shape[:-3], *pred.shape[-2:]).flatten(1))
+    return torch.where(n > 0, mean, float("nan"))
+
+
+def segmentation_distance_per_image(a: Tensor, b: Tensor, valid: Tensor | None = None) -> Tensor:
+    """:func:`segmentation_distance` (1 - mean IoU) of every pair of images at once; NaN without valid pixels.
+
+    One ``bincount`` builds the N confusion matrices (image index, class of ``b``, class of ``a``).
+
+    Shapes:
+        a, b [N, H, W] int, valid [N, H, W] bool -> [N]
+    """
+    mask = _valid_or_all(valid, b).flatten(1)
+    a, b = a.flatten(1).long(), b.flatten(1).long()
+    num_classes = int(max(a[mask].max(), b[mask].max())) + 1 if mask.any() else 1
+    if mask.any() and min(a[mask].min(), b[mask].min()) < 0:
+        raise ValueError("segmentation_distance_per_image got negative class labels at valid pixels; mask them with valid=....")
+    n_img, k = a.shape[0], num_classes
+    image = torch.arange(n_img, device=a.device)[:, None].expand_as(a)
+    index = ((image * k + b) * k + a)[mask]
+    confusion = torch.bincount(index, minlength=n_img * k * k).view(n_img, k, k).double()
+    intersection = confusion.diagonal(dim1=-2, dim2=-1)
+    union = confusion.sum(-1) + confusion.sum(-2) - intersection
+    return (1 - (intersection / union).nanmean(-1)).float()  # all classes absent -> NaN
+
+
+PER_IMAGE_DISTANCES: dict[str, Callable[[Tensor, Tensor, Tensor], Tensor]] = {
+    "segmentation": segmentation_distance_per_image,
+    "depth": silog_per_image,
+    "flow": epe_per_image,
+}
+""":data:`DDM_DISTANCES` of every image of a batch at once: ``d(a [N, *], b [N, *], valid) -> [N]``,
+NaN for an image without valid pixels."""
+
+
 def diversity_distance(
     samples: Tensor,
     target: Tensor,
@@ -184,6 +255,23 @@ def diversity_distance(
     accuracy = torch.stack([distance(target, samples[s], valid) for s in range(m)]).min()
     spread = torch.stack([distance(samples[s], samples[r], valid) for s in range(m) for r in range(m) if s != r])
     return accuracy - spread.mean()
+
+
+def diversity_distance_per_image(
+    samples: Tensor, target: Tensor, distance: Callable[[Tensor, Tensor, Tensor], Tensor], *, valid: Tensor
+) -> Tensor:
+    """:func:`diversity_distance` of every image of a batch at once, with a :data:`PER_IMAGE_DISTANCES` d.
+
+    Shapes:
+        samples [M >= 2, N, *], target [N, *], valid [N, *] -> [N] (NaN without valid pixels)
+    """
+    m = samples.shape[0]
+    if m < 2 or samples.shape[1:] != target.shape:
+        raise ValueError(f"samples must be [M >= 2, *target.shape], got {tuple(samples.shape)} for target "
+                         f"{tuple(target.shape)}. Draw at least two futures.")
+    accuracy = torch.stack([distance(target, samples[s], valid) for s in range(m)]).min(0).values
+    spread = torch.stack([distance(samples[s], samples[r], valid) for s in range(m) for r in range(m) if s != r])
+    return accuracy - spread.mean(0)
 
 
 def balanced_control_mae(

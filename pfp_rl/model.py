@@ -206,20 +206,36 @@ class PFPModel(TensorDictSequential):
         """
         if not isinstance(num_samples, int) or num_samples < 1:
             raise ValueError(f"num_samples must be a positive int, got {num_samples!r}.")
-        check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
-        td = tensordict.exclude(keys.LATENT)
-        stages = list(self.module)
-        split = next(i for i, m in enumerate(stages) if isinstance(m, LatentSampler))
-        for stage in stages[:split]:
-            td = stage(td)
-        td = td.expand(num_samples, *td.batch_size)
+        td = self.encode_context(tensordict.exclude(keys.LATENT)).expand(num_samples, *tensordict.batch_size)
         if latent is not None:
             expected = (num_samples, *tensordict.batch_size, self.config.distribution.latent_dim)
             if tuple(latent.shape) != expected:
                 raise ValueError(f"sample_futures(latent=...) must have shape [K, *batch, L] = {expected}, got "
                                  f"{tuple(latent.shape)}.")
             td = td.clone(False).set(keys.LATENT, latent)
-        for stage in stages[split:]:
+        for stage in self._stages()[1]:
+            td = stage(td)
+        return td
+
+    def _stages(self) -> tuple[list[nn.Module], list[nn.Module]]:
+        """The model's stages before the latent sampler (the context) and from it on (the futures)."""
+        stages = list(self.module)
+        split = next(i for i, m in enumerate(stages) if isinstance(m, LatentSampler))
+        return stages[:split], stages[split:]
+
+    def encode_context(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """The part of a call that does not depend on the latent: perception, dynamics, distributions.
+
+        :meth:`sample_futures` runs it once for K futures; ``benchmarks/sampled_futures.py`` times it
+        to bound what sharing it can gain.
+
+        Shapes:
+            tensordict of batch [*] -> the same with ``"features"``, ``"dynamics"`` and the
+            distributions' ``loc`` / ``scale``
+        """
+        check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
+        td = tensordict
+        for stage in self._stages()[0]:
             td = stage(td)
         return td
 

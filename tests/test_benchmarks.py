@@ -74,6 +74,11 @@ def test_sampled_futures_json(quick_results):
         per = r["per_k"][k]
         assert set(per["timings"]) == {"loop", "batched", "sample_futures"}
         assert per["sample_futures_speedup"] > 0
+        share = r["context_share"]
+        assert per["shared_context_bound"] == pytest.approx(int(k) / (share + int(k) * (1 - share)))
+        assert per["roofline_bound"] > 0
+    assert 0 < r["context_share"] < 1.5  # context <= one whole call, give or take timing noise
+    assert r["future_flops"] > 0 and r["peak_flop_per_s"] > 0
     assert "goal_met" in r
 
 
@@ -131,3 +136,15 @@ def test_sample_futures_matches_one_call_per_latent():
     assert drawn.get(keys.LATENT).std(0).min() > 0  # independent draws, not one latent copied
     with pytest.raises(ValueError, match=r"must have shape \[K, \*batch, L\]"):
         model.sample_futures(context, 3, latent=latent[:, :1])
+
+
+def test_encode_context_is_the_latent_free_part_of_a_call():
+    cfg = PFPConfig.preset("debug")
+    model = build_model(cfg).eval()
+    context = random_batch(cfg, 2, frames=cfg.data.past_frames).select(keys.PIXELS, keys.COMMAND)
+    with torch.no_grad():
+        encoded = model.encode_context(context.clone())
+        full = model(context.clone())
+    for key in (keys.FEATURES, keys.DYNAMICS, keys.PRESENT_LOC, keys.PRESENT_SCALE):
+        torch.testing.assert_close(encoded.get(key), full.get(key))
+    assert keys.LATENT not in encoded.keys() and keys.PREDICTION not in encoded.keys()

@@ -8,15 +8,20 @@ import torch
 
 from pfp_rl.metrics import (
     DDM_DISTANCES,
+    PER_IMAGE_DISTANCES,
     auroc,
     balanced_control_mae,
     differential_entropy,
     diversity_distance,
+    diversity_distance_per_image,
     epe,
+    epe_per_image,
     iou,
     m_perception,
     segmentation_distance,
+    segmentation_distance_per_image,
     silog,
+    silog_per_image,
 )
 
 
@@ -127,3 +132,47 @@ def test_auroc_ranks_and_ties():
     assert auroc(torch.tensor([0.1, 0.4, 0.4, 0.9]), torch.tensor([0, 0, 1, 1])) == pytest.approx(3.5 / 4)
     with pytest.raises(ValueError, match="needs positives and negatives"):
         auroc(torch.tensor([0.1, 0.2]), torch.tensor([1, 1]))
+
+
+def _random_images(n: int = 5, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    labels = lambda: torch.randint(0, 4, (n, 6, 7), generator=g)  # noqa: E731
+    depth = lambda: torch.rand(n, 1, 6, 7, generator=g) * 50 + 0.5  # noqa: E731
+    flow = lambda: torch.randn(n, 2, 6, 7, generator=g)  # noqa: E731
+    valid = torch.rand(n, 1, 6, 7, generator=g) > 0.3
+    valid[1] = False  # an image without a single valid pixel
+    return labels, depth, flow, valid
+
+
+def test_per_image_metrics_equal_the_scalar_ones_image_by_image():
+    labels, depth, flow, valid = _random_images()
+    cases = [(silog_per_image, silog, depth(), depth(), valid),
+             (epe_per_image, epe, flow(), flow(), valid),
+             (segmentation_distance_per_image, segmentation_distance, labels(), labels(), valid[:, 0])]
+    for batched, scalar, a, b, mask in cases:
+        out = batched(a, b, mask)
+        assert out.shape == (5,)
+        assert math.isnan(out[1]), batched.__name__  # no valid pixel -> NaN, left out of means
+        for i in (0, 2, 3, 4):
+            assert out[i].item() == pytest.approx(scalar(a[i : i + 1], b[i : i + 1], mask[i : i + 1]).item(),
+                                                  rel=1e-5, abs=1e-6), batched.__name__
+    assert PER_IMAGE_DISTANCES["depth"] is silog_per_image
+
+
+def test_per_image_segmentation_distance_by_hand():
+    a = torch.tensor([[[0, 1], [1, 1]], [[2, 2], [2, 2]]])
+    b = torch.tensor([[[0, 1], [0, 1]], [[2, 2], [2, 2]]])
+    # image 0: class 0 IoU 1/2, class 1 IoU 2/3 -> 1 - 7/12; image 1: identical -> 0
+    torch.testing.assert_close(segmentation_distance_per_image(a, b), torch.tensor([5 / 12, 0.0]))
+
+
+def test_per_image_ddm_equals_the_scalar_ddm():
+    labels, depth, flow, valid = _random_images(seed=1)
+    samples, target = depth().unsqueeze(0).expand(3, -1, -1, -1, -1) * torch.rand(3, 5, 1, 1, 1) + 0.1, depth()
+    out = diversity_distance_per_image(samples, target, silog_per_image, valid=valid)
+    assert math.isnan(out[1])
+    for i in (0, 2, 3, 4):
+        expected = diversity_distance(samples[:, i : i + 1], target[i : i + 1], silog, valid=valid[i : i + 1])
+        assert out[i].item() == pytest.approx(expected.item(), rel=1e-4, abs=1e-6)
+    with pytest.raises(ValueError, match="at least two futures"):
+        diversity_distance_per_image(samples[:1], target, silog_per_image, valid=valid)
