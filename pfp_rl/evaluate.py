@@ -58,7 +58,8 @@ def repeat_frame(batch: TensorDictBase, *, present_index: int, future_frames: in
     t = present_index
     depth = batch.get(keys.DEPTH)[:, t]
     valid = batch.get(keys.DEPTH_VALID)[:, t].bool()
-    fill = torch.stack([d[v].median() if v.any() else d.new_tensor(1.0) for d, v in zip(depth, valid)])
+    # nanmedian is torch.median (the lower middle value) over the valid pixels; all-NaN rows -> 1 m
+    fill = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(1).values.nan_to_num(1.0)
     depth = torch.where(valid, depth, fill[:, None, None, None]).clamp_min(1e-3)
     rep = lambda x: x.unsqueeze(1).expand(x.shape[0], future_frames, *x.shape[1:])  # noqa: E731
     return {"segmentation": rep(batch.get(keys.SEGMENTATION)[:, t]), "depth": rep(depth),

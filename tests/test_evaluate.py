@@ -93,3 +93,16 @@ def test_bad_input_is_a_clear_error():
         evaluate(model, [random_batch(CFG, 2, frames=5)], num_samples=2)
     with pytest.raises(ValueError, match="got no batches"):
         evaluate(model, [], num_samples=2)
+
+
+def test_repeat_frame_fills_invalid_depth_with_the_median_valid_depth():
+    batch = random_batch(CFG, 2)
+    t, n_f = CFG.data.present_index, CFG.data.future_frames
+    depth = torch.arange(1.0, 1.0 + math.prod(CFG.data.image_size)).view(1, 1, *CFG.data.image_size)
+    batch[keys.DEPTH][:, t] = depth
+    valid = torch.zeros_like(batch[keys.DEPTH_VALID][:, t])
+    valid[0, 0, 0, :3] = True  # image 0: depths 1, 2, 3 valid -> median 2; image 1: none valid -> 1 m
+    batch[keys.DEPTH_VALID][:, t] = valid
+    rep = repeat_frame(batch, present_index=t, future_frames=n_f)["depth"][:, 0, 0]
+    assert rep[0, 0, :3].tolist() == [1.0, 2.0, 3.0] and (rep[0].flatten()[3:] == 2.0).all()
+    assert (rep[1] == 1.0).all()
