@@ -50,3 +50,24 @@ def test_visualize_runs_with_no_arguments(shipped, tmp_path, monkeypatch, capsys
     assert main(["visualize", "--sequences", "1", "--samples", "2", "--no-gif"]) == 0
     assert (tmp_path / "pfp_pictures" / "sequence_0.png").stat().st_size > 0
     assert "using the shipped model checkpoint" in capsys.readouterr().out
+
+
+def test_every_sub_command_maps_errors_to_exit_codes(capsys, monkeypatch):
+    """One mapping for all sub-commands: bad input -> 2 with a message, a diverged run -> 3, bugs propagate."""
+    from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.cli.errors import BAD_INPUT, DIVERGED, run_reporting_errors
+    from pfp_rl.train import TrainingDiverged
+
+    def raising(error):
+        def run():
+            raise error
+        return run
+
+    for error in (ValueError("bad size"), FileNotFoundError("no data"), CheckpointError("truncated")):
+        assert run_reporting_errors("eval", raising(error)) == BAD_INPUT
+        assert capsys.readouterr().err == f"pfp-rl eval: error: {error}\n"
+    assert run_reporting_errors("train", raising(TrainingDiverged("loss is nan"))) == DIVERGED
+    assert "pfp-rl train: training diverged: loss is nan" in capsys.readouterr().err
+    assert run_reporting_errors("demo", lambda: None) == 0
+    with pytest.raises(KeyError):
+        run_reporting_errors("demo", raising(KeyError("a bug keeps its traceback")))

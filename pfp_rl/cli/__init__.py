@@ -1,7 +1,8 @@
 """The ``pfp-rl`` command: one sub-command per module of this package.
 
 Each sub-command lives in ``pfp_rl/cli/<name>.py`` and defines ``add_parser(subparsers)``, which
-registers its parser and sets ``func`` to the function that runs it.
+registers its parser and sets ``func`` to the function that runs it. Errors become exit codes in one
+place, :func:`pfp_rl.cli.errors.run_reporting_errors` (2: bad input, 3: a diverged training run).
 """
 from __future__ import annotations
 
@@ -32,4 +33,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.subcommand is None:
         parser.print_help()
         return 0
-    return int(args.func(args) or 0)
+    from pfp_rl.cli.errors import run_reporting_errors
+
+    return run_reporting_errors(args.subcommand, lambda: args.func(args))

@@ -5,7 +5,6 @@ Example: ``pfp-rl collect --scenario intersection --episodes 20 --out data/inter
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 
 from pfp_rl.envs.scenarios import SCENARIOS
@@ -43,15 +42,11 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.data import collect_expert_data
 
     start = time.perf_counter()
-    try:
-        _, manifest = collect_expert_data(
-            args.out, args.scenario, args.episodes, seed=args.seed, image_size=args.resolution,
-            metres_per_pixel=args.metres_per_pixel, frame_rate=args.frame_rate, duration=args.duration,
-            workers=args.workers, progress=not args.no_progress,
-        )
-    except (ValueError, FileNotFoundError) as err:  # bad input: a message, not a traceback
-        print(f"pfp-rl collect: error: {err}", file=sys.stderr)
-        return 2
+    _, manifest = collect_expert_data(
+        args.out, args.scenario, args.episodes, seed=args.seed, image_size=args.resolution,
+        metres_per_pixel=args.metres_per_pixel, frame_rate=args.frame_rate, duration=args.duration,
+        workers=args.workers, progress=not args.no_progress,
+    )
     print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames of {manifest['scenario']} "
           f"at {manifest['frame_rate']} Hz, {manifest['image_size'][0]}x{manifest['image_size'][1]} px "
           f"({time.perf_counter() - start:.1f} s)")

@@ -6,7 +6,6 @@ pictures are. ``--quick`` is a one-minute smoke run on the debug preset.
 from __future__ import annotations
 
 import argparse
-import sys
 
 
 def add_parser(subparsers) -> None:
@@ -24,18 +23,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import CheckpointError
     from pfp_rl.demo import run_demo
-    from pfp_rl.train import TrainingDiverged
 
-    try:
-        run_demo(args.out, quick=args.quick, device=args.device, workers=args.workers,
-                 train_minutes=args.train_minutes, progress=not args.no_progress,
-                 threads=args.threads or None)
-    except TrainingDiverged as err:
-        print(f"pfp-rl demo: training diverged: {err}", file=sys.stderr)
-        return 3
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        print(f"pfp-rl demo: error: {err}", file=sys.stderr)
-        return 2
+    run_demo(args.out, quick=args.quick, device=args.device, workers=args.workers,
+             train_minutes=args.train_minutes, progress=not args.no_progress, threads=args.threads or None)
     return 0

@@ -8,7 +8,6 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import sys
 
 from pfp_rl.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
@@ -38,31 +37,22 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import CheckpointError
     from pfp_rl.drive import drive, format_table, write_results
 
     from pfp_rl.cli.defaults import checkpoint_or_default
 
     planner_kwargs = {}
     if args.policy != "expert":
-        try:
-            args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "model")
-        except FileNotFoundError as err:
-            print(f"pfp-rl drive: error: {err}", file=sys.stderr)
-            return 2
+        args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "model")
     if args.policy == "plan":
         planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
                               optim_steps=args.optim_steps)
-    try:
-        results = drive(
-            args.policy, checkpoint=args.checkpoint, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
-            max_steps=args.max_steps, command=args.high_level_command, planner=args.planner,
-            image_size=(args.resolution, args.resolution), video_dir=args.video, video_episodes=args.video_episodes,
-            **planner_kwargs,
-        )
-    except (ValueError, FileNotFoundError, CheckpointError) as err:  # bad input: a message, not a traceback
-        print(f"pfp-rl drive: error: {err}", file=sys.stderr)
-        return 2
+    results = drive(
+        args.policy, checkpoint=args.checkpoint, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
+        max_steps=args.max_steps, command=args.high_level_command, planner=args.planner,
+        image_size=(args.resolution, args.resolution), video_dir=args.video, video_episodes=args.video_episodes,
+        **planner_kwargs,
+    )
     print(format_table(results))
     if args.output:
         print(f"wrote {write_results(results, args.output)}")

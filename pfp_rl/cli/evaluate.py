@@ -6,7 +6,6 @@ writes ``eval.md`` and ``eval.json`` (per future horizon; sample, mean-latent an
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 
@@ -35,21 +34,15 @@ def default_out(checkpoint: str, name: str = "eval") -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import CheckpointError
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.distributed import default_device
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
 
-    try:
-        args.checkpoint = checkpoint_or_default(args.checkpoint)
-        out = Path(args.out) if args.out else default_out(args.checkpoint)
-        data = data_or_fresh(args.data, args.checkpoint, out)
-        report = evaluate_checkpoint(args.checkpoint, data, sequences=args.sequences,
-                                     batch_size=args.batch_size, num_samples=args.samples,
-                                     device=args.device or default_device(), seed=args.seed)
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        print(f"pfp-rl eval: error: {err}", file=sys.stderr)
-        return 2
+    args.checkpoint = checkpoint_or_default(args.checkpoint)
+    out = Path(args.out) if args.out else default_out(args.checkpoint)
+    data = data_or_fresh(args.data, args.checkpoint, out)
+    report = evaluate_checkpoint(args.checkpoint, data, sequences=args.sequences, batch_size=args.batch_size,
+                                 num_samples=args.samples, device=args.device or default_device(), seed=args.seed)
     md, js = write_report(report, out)
     print(format_markdown(report, per_horizon=False))
     print(f"wrote {md} and {js}")

@@ -72,11 +72,7 @@ def run(args: argparse.Namespace) -> int:
         for v in study_variants():
             print(f"{v.name:22s} {v.label:40s} {v.overrides}")
         return 0
-    try:
-        settings = settings_from_args(args)
-    except ValueError as err:
-        print(f"pfp-rl study: error: {err}", file=sys.stderr)
-        return 2
+    settings = settings_from_args(args)
     out = args.out or ("runs/study-quick" if args.quick else "runs/study")
     report = args.report or (None if args.quick else "docs/RESULTS.md")
     argv = sys.argv[1:]

@@ -13,6 +13,7 @@ import json
 import os
 import sys
 
+from pfp_rl.cli.errors import run_reporting_errors
 from pfp_rl.config import PRESETS, PFPConfig
 
 
@@ -86,25 +87,16 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import CheckpointError
-    from pfp_rl.train import TrainingDiverged, train
+    from pfp_rl.train import train
 
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
-    try:
-        config = build_config(args)
-        result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
-                       resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
-                       time_budget_s=None if args.time_budget is None else 60 * args.time_budget,
-                       compile=args.compile)
-    except TrainingDiverged as err:
-        print(f"pfp-rl train: training diverged: {err}", file=sys.stderr)
-        return 3
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        print(f"pfp-rl train: error: {err}", file=sys.stderr)
-        return 2
+    config = build_config(args)
+    result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
+                   resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
+                   time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile)
     if result.rank_digests and len(result.rank_digests) > 1 and len(set(result.rank_digests)) > 1:
         print("pfp-rl train: warning: ranks ended with different weights", file=sys.stderr)
     if os.environ.get("RANK", "0") == "0":
@@ -117,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="pfp-rl train", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     _add_arguments(parser)
-    return run(parser.parse_args(argv))
+    args = parser.parse_args(argv)
+    return run_reporting_errors("train", lambda: run(args))
 
 
 if __name__ == "__main__":

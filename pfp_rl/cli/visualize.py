@@ -6,7 +6,6 @@ writes ``sequence_<i>.png`` and ``sequence_<i>.gif``.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from pfp_rl.cli.evaluate import default_out
@@ -29,24 +28,18 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import CheckpointError, load_model
+    from pfp_rl.checkpoint import load_model
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.distributed import default_device
     from pfp_rl.sources import fixed_batches
     from pfp_rl.visualize import visualize
 
-    try:
-        args.checkpoint = checkpoint_or_default(args.checkpoint)
-        out = Path(args.out) if args.out else default_out(args.checkpoint, "pictures")
-        data = data_or_fresh(args.data, args.checkpoint, out)
-        model = load_model(args.checkpoint, device=args.device or default_device())
-        batches = fixed_batches(data, model.config, sequences=args.sequences,
-                                batch_size=args.sequences, seed=args.seed)
-        paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples,
-                          gif=not args.no_gif)
-    except (ValueError, FileNotFoundError, CheckpointError) as err:
-        print(f"pfp-rl visualize: error: {err}", file=sys.stderr)
-        return 2
+    args.checkpoint = checkpoint_or_default(args.checkpoint)
+    out = Path(args.out) if args.out else default_out(args.checkpoint, "pictures")
+    data = data_or_fresh(args.data, args.checkpoint, out)
+    model = load_model(args.checkpoint, device=args.device or default_device())
+    batches = fixed_batches(data, model.config, sequences=args.sequences, batch_size=args.sequences, seed=args.seed)
+    paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples, gif=not args.no_gif)
     for path in paths:
         print(path)
     return 0

@@ -1,0 +1,28 @@
+"""One mapping from errors to exit codes for every ``pfp-rl`` sub-command.
+
+Bad input (a ``ValueError``, a missing file, an unreadable checkpoint) prints
+``pfp-rl <command>: error: <message>`` and exits with 2, with no traceback; a training run that
+diverged prints its message and exits with 3. Anything else is a bug and keeps its traceback.
+"""
+from __future__ import annotations
+
+import sys
+from typing import Callable
+
+BAD_INPUT = 2
+DIVERGED = 3
+
+
+def run_reporting_errors(command: str, run: Callable[[], int | None]) -> int:
+    """``run()``'s exit code (None -> 0), or the code of a known error, reported on stderr."""
+    from pfp_rl.checkpoint import CheckpointError
+    from pfp_rl.train import TrainingDiverged
+
+    try:
+        return int(run() or 0)
+    except TrainingDiverged as err:
+        print(f"pfp-rl {command}: training diverged: {err}", file=sys.stderr)
+        return DIVERGED
+    except (ValueError, FileNotFoundError, CheckpointError) as err:
+        print(f"pfp-rl {command}: error: {err}", file=sys.stderr)
+        return BAD_INPUT
