@@ -10,7 +10,9 @@
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
 4. drives the best imitation policy and the planner closed-loop next to the expert
    (:func:`pfp_rl.drive.drive`);
-5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study_tables`).
+5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study_tables`,
+   :mod:`pfp_rl.study_report`); driving, pictures and shipped checkpoints are in
+   :mod:`pfp_rl.study_outputs`.
 
 Everything lands under one study folder::
 
@@ -41,7 +43,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 
@@ -291,70 +293,7 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
     })
 
 
-# Driving, figures, shipping ---------------------------------------------------------------------
-
-
-def _best(done: dict[str, dict], names: list[str], score: Callable[[dict], float | None], *, lower: bool) -> str | None:
-    scored = [(score(done[n]), n) for n in names if n in done and score(done[n]) is not None]
-    if not scored:
-        return None
-    return (min(scored) if lower else max(scored))[1]
-
-
-def _m_perception(record: dict) -> float | None:
-    return record["eval"]["perception"]["sample"]["mean"].get("m_perception")
-
-
-def _control_mae(record: dict) -> float | None:
-    control = record["eval"]["control"]
-    values = [control["steering"][0], control["speed"][0]]
-    return None if any(v is None for v in values) else sum(values)
-
-
-def best_imitation(done: dict[str, dict]) -> str | None:
-    """The variant with the lowest balanced steering + speed MAE (Table 4) drives by imitation."""
-    return _best(done, [n for n in done if n != "planner"], _control_mae, lower=True)
-
-
-def best_model(done: dict[str, dict]) -> str | None:
-    """The probabilistic variant (not the planner's) with the highest M_perception (Table 1)."""
-    names = [n for n, r in done.items() if r["config"]["distribution"]["probabilistic"] and n != "planner"]
-    return _best(done, names, _m_perception, lower=False)
-
-
-def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> dict[str, dict]:
-    """Closed-loop driving of the expert, the best imitation policy and the planner; cached on disk."""
-    from pfp_rl.drive import drive, summarize
-
-    jobs = {"expert": None, "imitation": best_imitation(done), "plan": "planner" if "planner" in done else None}
-    results: dict[str, dict] = {}
-    for policy, variant in jobs.items():
-        path = out / "drive" / f"{policy}.json"
-        if path.exists():
-            cached = json.loads(path.read_text())
-            if cached.get("variant") == variant:
-                results[policy] = cached
-                continue
-        if policy != "expert" and variant is None:
-            continue
-        start = time.monotonic()
-        episodes = settings.planner_episodes if policy == "plan" else settings.drive_episodes
-        _log(f"driving: {policy}{f' ({variant})' if variant else ''}, {episodes} episode(s) per scenario")
-        checkpoint = done[variant]["checkpoint"] if variant else None
-        planner_kwargs = {}
-        if policy == "plan":
-            planner_kwargs = dict(num_candidates=settings.planner_candidates, top_k=settings.planner_top_k,
-                                  optim_steps=settings.planner_optim_steps)
-        per_scenario = {}
-        for scenario in STUDY_SCENARIOS:
-            runs = drive(policy, checkpoint=checkpoint, scenario=scenario, episodes=episodes,
-                         seed=settings.seed + DRIVE_SEED_OFFSET, max_steps=settings.drive_max_steps,
-                         image_size=tuple(settings.base_config().data.image_size), **planner_kwargs)
-            per_scenario[scenario] = {"summary": summarize(runs), "episodes": [dataclasses.asdict(e) for e in runs]}
-        results[policy] = _finite({"policy": policy, "variant": variant, "scenarios": per_scenario,
-                                   "seconds": time.monotonic() - start})
-        _write_json(path, results[policy])
-    return results
+# Shipped checkpoints ------------------------------------------------------------------------
 
 
 def default_checkpoint(role: str = "model") -> Path:
@@ -368,50 +307,6 @@ def default_checkpoint(role: str = "model") -> Path:
             f"it with the full cpu-preset study (`pfp-rl study`), which copies its best model there."
         )
     return path
-
-
-def ship_checkpoints(done: dict[str, dict]) -> dict[str, str]:
-    """Weights-only copies of the best model and the planner's model in ``pfp_rl/assets/``."""
-    from pfp_rl.checkpoint import load_model, save_checkpoint
-
-    shipped = {}
-    for role, variant in (("model", best_model(done)), ("planner", "planner" if "planner" in done else None)):
-        if variant is None:
-            continue
-        model = load_model(done[variant]["checkpoint"])
-        path = ASSETS / DEFAULT_CHECKPOINTS[role]
-        save_checkpoint(path, model=model, step=done[variant]["train"]["step"], rng=False,
-                        extra={"study_variant": variant})
-        path.chmod(0o644)  # save_checkpoint's temporary file is private (0600); package data must be readable
-        shipped[role] = f"pfp_rl/assets/{path.name} ({variant}, {path.stat().st_size / 1e6:.1f} MB)"
-        _log(f"shipped {shipped[role]}")
-    return shipped
-
-
-def make_figures(report_dir: Path, done: dict[str, dict], batches: dict[str, list], *,
-                 num_samples: int = 3) -> list[str]:
-    """Sampled futures of the best model at the intersection test windows where its samples differ most."""
-    import torch
-
-    from pfp_rl.checkpoint import load_model
-    from pfp_rl.train import sample_diversity
-    from pfp_rl.visualize import visualize
-
-    variant = best_model(done)
-    if variant is None:
-        return []
-    model = load_model(done[variant]["checkpoint"])
-    windows = [b[i : i + 1] for b in batches["intersection"] for i in range(b.shape[0])]
-    torch.manual_seed(0)
-    scores = [sample_diversity(model, w, samples=num_samples)["sample_diversity"] for w in windows]
-    order = sorted(range(len(windows)), key=lambda i: -scores[i])[:2]
-    chosen = torch.cat([windows[i] for i in order])
-    out_dir = report_dir / "figures" / "study_intersection"
-    paths = visualize(model, [chosen], out_dir, sequences=len(order), num_samples=num_samples)
-    _log(f"figures: {variant}, intersection windows with sample diversity "
-         f"{', '.join(f'{scores[i]:.3f}' for i in order)} -> {out_dir}")
-    return [{"path": str(p), "variant": variant, "sample_diversity": scores[i], "num_samples": num_samples}
-            for p, i in zip(paths, order)]
 
 
 def _exit_with_parent() -> None:
@@ -483,7 +378,8 @@ def load_results(out: str | Path) -> dict[str, Any]:
 
 
 def _write_report(out: Path, report: Path, *, partial: bool, notes: list[str]) -> None:
-    from pfp_rl.study_tables import render_report, results_json
+    from pfp_rl.study_report import render_report
+    from pfp_rl.study_tables import results_json
 
     results = load_results(out)
     results["study"]["notes"] = notes
@@ -502,6 +398,8 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         report: where to write the Markdown report (and ``.json`` beside it); default ``OUT/RESULTS.md``.
         command: the command line to record in the report.
     """
+    from pfp_rl.study_outputs import m_perception_of, make_figures, run_driving, ship_checkpoints
+
     out = Path(out)
     report = Path(report) if report is not None else out / "RESULTS.md"
     start = time.monotonic()
@@ -563,7 +461,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         finished_times.append(seconds)
         remaining = sum(1 for v in variants if not (out / "runs" / v.name / "done.json").exists())
         eta = sum(finished_times) / len(finished_times) * remaining / settings.jobs
-        m = _m_perception(record)
+        m = m_perception_of(record)
         _log(f"{name}: done in {seconds:.0f} s (train {record['seconds']['train']:.0f} s, eval "
              f"{record['seconds']['eval']:.0f} s); M_perception {'-' if m is None else f'{m:+.1f}%'}; "
              f"{remaining} to go, ~{eta / 60:.0f} min")
