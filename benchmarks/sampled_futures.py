@@ -80,13 +80,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     with torch.inference_mode(), set_interaction_type(InteractionType.RANDOM):
         peak_fn = matmul_peak_fn(256 if args.quick else 1024)
-        parts = interleaved({"context": lambda: model.encode_context(context.clone(False)),
-                             "single_call": lambda: model(context.clone(False)), "matmul_peak": peak_fn},
-                            repeats=repeats)
+        fns = {"context": lambda: model.encode_context(context.clone(False)),
+               "single_call": lambda: model(context.clone(False)), "matmul_peak": peak_fn}
+        parts = interleaved(fns, repeats=repeats)
         share = parts["context"].median / parts["single_call"].median
         peak = count_flops(peak_fn) / parts["matmul_peak"].median
-        future_flops = count_flops(lambda: model(context.clone(False))) - \
-            count_flops(lambda: model.encode_context(context.clone(False)))
+        future_flops = count_flops(fns["single_call"]) - count_flops(fns["context"])
         results.update(context_timings=parts, context_share=share, peak_flop_per_s=peak,
                        future_flops=future_flops)
         for k in ks:

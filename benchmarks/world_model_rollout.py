@@ -88,7 +88,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     model = build_model(config).eval()
     env = PFPWorldModelEnv(model)
     planner_env = PFPWorldModelEnv(model, outputs=("segmentation", "flow"), observe_predictions=False)
-    planner_imagination = planner_env.world_model[0].module
     step_module = env.world_model  # ImaginationStep -> SceneReward -> done, on tensors via TensorDict keys
     imagination, reward = step_module[0].module, step_module[1].module
     dreamer_env, prior, dreamer_reward = make_dreamer_env(config.future.action_dim)
@@ -114,24 +113,19 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                                  batch_size=[batch])
             d_state = dreamer_env.reset(d_state)
 
-            def pfp_env() -> None:
-                env.rollout(horizon, tensordict=state.clone(False), auto_reset=False, break_when_any_done=False)
+            def env_rollout(world: PFPWorldModelEnv, start: TensorDict) -> Callable[[], Any]:
+                return lambda: world.rollout(horizon, tensordict=start.clone(False), auto_reset=False,
+                                             break_when_any_done=False)
 
-            def pfp_direct() -> None:
-                hidden, latent = state.get(keys.HIDDEN), state.get(keys.LATENT)
-                for i in range(horizon):
-                    hidden, segmentation, _, flow = imagination(hidden, latent, actions[i])
-                    reward(segmentation, flow)
+            def direct(world: PFPWorldModelEnv, start: TensorDict) -> Callable[[], Any]:
+                step = world.world_model[0].module  # its outputs end with the flow the reward reads
 
-            def pfp_env_planner() -> None:
-                planner_env.rollout(horizon, tensordict=planner_state.clone(False), auto_reset=False,
-                                    break_when_any_done=False)
-
-            def pfp_direct_planner() -> None:
-                hidden, latent = planner_state.get(keys.HIDDEN), planner_state.get(keys.LATENT)
-                for i in range(horizon):
-                    hidden, segmentation, flow = planner_imagination(hidden, latent, actions[i])
-                    reward(segmentation, flow)
+                def run() -> None:
+                    hidden, latent = start.get(keys.HIDDEN), start.get(keys.LATENT)
+                    for i in range(horizon):
+                        hidden, segmentation, *_, flow = step(hidden, latent, actions[i])
+                        reward(segmentation, flow)
+                return run
 
             def dreamer_env_rollout() -> None:
                 dreamer_env.rollout(horizon, tensordict=d_state.clone(False), auto_reset=False,
@@ -143,9 +137,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                     _, _, s, b = prior(s, b, actions[i])
                     dreamer_reward(s, b)
 
-            fns: dict[str, Callable[[], Any]] = {"pfp_env": pfp_env, "pfp_direct": pfp_direct,
-                                                 "pfp_env_planner": pfp_env_planner,
-                                                 "pfp_direct_planner": pfp_direct_planner,
+            fns: dict[str, Callable[[], Any]] = {"pfp_env": env_rollout(env, state), "pfp_direct": direct(env, state),
+                                                 "pfp_env_planner": env_rollout(planner_env, planner_state),
+                                                 "pfp_direct_planner": direct(planner_env, planner_state),
                                                  "dreamer_env": dreamer_env_rollout, "dreamer_direct": dreamer_direct}
             flops = {name: count_flops(fn) / (horizon * batch) for name, fn in fns.items()}
             timings = interleaved(fns, repeats=repeats)

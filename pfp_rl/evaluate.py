@@ -32,7 +32,7 @@ from pfp_rl.metrics import (
     PER_IMAGE_DISTANCES,
     balanced_control_mae,
     differential_entropy,
-    diversity_distance_per_image,
+    diversity_distance,
     epe_per_image,
     iou,
     m_perception,
@@ -244,8 +244,8 @@ def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> t
     out = []
     for task in TASKS:
         b, n_f = target[task].shape[:2]
-        ddm = diversity_distance_per_image(samples[task].flatten(1, 2), target[task].flatten(0, 1),
-                                           PER_IMAGE_DISTANCES[task], valid=target[f"{task}_valid"].flatten(0, 1))
+        ddm = diversity_distance(samples[task].flatten(1, 2), target[task].flatten(0, 1), PER_IMAGE_DISTANCES[task],
+                                 valid=target[f"{task}_valid"].flatten(0, 1))
         out.append(ddm.view(b, n_f))
     return torch.stack(out, -1)
 

@@ -6,7 +6,7 @@
   ``DDM_DISTANCES``;
 - the same per image of a batch in one call (NaN for an image without valid pixels), what the
   evaluation uses: :func:`silog_per_image`, :func:`epe_per_image`,
-  :func:`segmentation_distance_per_image`, :func:`diversity_distance_per_image`;
+  :func:`segmentation_distance_per_image`, and :func:`diversity_distance` with them;
 - control: :func:`balanced_control_mae`;
 - uncertainty: :func:`differential_entropy` of the present distribution and :func:`auroc`, to
   check that entropy flags unusual scenes.
@@ -36,7 +36,6 @@ __all__ = [
     "silog_per_image",
     "epe_per_image",
     "segmentation_distance_per_image",
-    "diversity_distance_per_image",
     "PER_IMAGE_DISTANCES",
     "balanced_control_mae",
     "differential_entropy",
@@ -203,9 +202,12 @@ def segmentation_distance_per_image(a: Tensor, b: Tensor, valid: Tensor | None =
     """
     mask = _valid_or_all(valid, b).flatten(1)
     a, b = a.flatten(1).long(), b.flatten(1).long()
-    num_classes = int(max(a[mask].max(), b[mask].max())) + 1 if mask.any() else 1
-    if mask.any() and min(a[mask].min(), b[mask].min()) < 0:
-        raise ValueError("segmentation_distance_per_image got negative class labels at valid pixels; mask them with valid=....")
+    num_classes = 1
+    if mask.any():
+        if min(a[mask].min(), b[mask].min()) < 0:
+            raise ValueError("segmentation_distance_per_image got negative class labels at valid pixels; mask them "
+                             "with valid=....")
+        num_classes = int(max(a[mask].max(), b[mask].max())) + 1
     n_img, k = a.shape[0], num_classes
     image = torch.arange(n_img, device=a.device)[:, None].expand_as(a)
     index = ((image * k + b) * k + a)[mask]
@@ -240,11 +242,13 @@ def diversity_distance(
     Args:
         samples: M >= 2 predicted futures, e.g. label maps from M latents of the present distribution.
         target: the observed future Y.
-        distance: ``d(a, b, valid) -> []``, e.g. ``DDM_DISTANCES["depth"]``.
+        distance: ``d(a, b, valid) -> []``, e.g. ``DDM_DISTANCES["depth"]``; or a per-image
+            ``d(a, b, valid) -> [N]`` of :data:`PER_IMAGE_DISTANCES`, which gives one DDM per image
+            (NaN for an image without valid pixels).
         valid: pixels of the target that count, passed to ``distance``.
 
     Shapes:
-        samples [M, *], target [*], valid broadcastable to the target -> []
+        samples [M, *], target [*], valid broadcastable to the target -> [] (per-image d: [N])
     """
     m = samples.shape[0]
     if m < 2 or samples.shape[1:] != target.shape:
@@ -252,23 +256,6 @@ def diversity_distance(
             f"samples must be [M >= 2, *target.shape] = [M, {', '.join(map(str, target.shape))}], got "
             f"{tuple(samples.shape)}. Draw at least two futures."
         )
-    accuracy = torch.stack([distance(target, samples[s], valid) for s in range(m)]).min()
-    spread = torch.stack([distance(samples[s], samples[r], valid) for s in range(m) for r in range(m) if s != r])
-    return accuracy - spread.mean()
-
-
-def diversity_distance_per_image(
-    samples: Tensor, target: Tensor, distance: Callable[[Tensor, Tensor, Tensor], Tensor], *, valid: Tensor
-) -> Tensor:
-    """:func:`diversity_distance` of every image of a batch at once, with a :data:`PER_IMAGE_DISTANCES` d.
-
-    Shapes:
-        samples [M >= 2, N, *], target [N, *], valid [N, *] -> [N] (NaN without valid pixels)
-    """
-    m = samples.shape[0]
-    if m < 2 or samples.shape[1:] != target.shape:
-        raise ValueError(f"samples must be [M >= 2, *target.shape], got {tuple(samples.shape)} for target "
-                         f"{tuple(target.shape)}. Draw at least two futures.")
     accuracy = torch.stack([distance(target, samples[s], valid) for s in range(m)]).min(0).values
     spread = torch.stack([distance(samples[s], samples[r], valid) for s in range(m) for r in range(m) if s != r])
     return accuracy - spread.mean(0)

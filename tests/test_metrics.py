@@ -13,7 +13,6 @@ from pfp_rl.metrics import (
     balanced_control_mae,
     differential_entropy,
     diversity_distance,
-    diversity_distance_per_image,
     epe,
     epe_per_image,
     iou,
@@ -169,10 +168,10 @@ def test_per_image_segmentation_distance_by_hand():
 def test_per_image_ddm_equals_the_scalar_ddm():
     labels, depth, flow, valid = _random_images(seed=1)
     samples, target = depth().unsqueeze(0).expand(3, -1, -1, -1, -1) * torch.rand(3, 5, 1, 1, 1) + 0.1, depth()
-    out = diversity_distance_per_image(samples, target, silog_per_image, valid=valid)
+    out = diversity_distance(samples, target, silog_per_image, valid=valid)
     assert math.isnan(out[1])
     for i in (0, 2, 3, 4):
         expected = diversity_distance(samples[:, i : i + 1], target[i : i + 1], silog, valid=valid[i : i + 1])
         assert out[i].item() == pytest.approx(expected.item(), rel=1e-4, abs=1e-6)
     with pytest.raises(ValueError, match="at least two futures"):
-        diversity_distance_per_image(samples[:1], target, silog_per_image, valid=valid)
+        diversity_distance(samples[:1], target, silog_per_image, valid=valid)

@@ -43,8 +43,9 @@ from torchrl.envs import ModelBasedEnvBase
 from pfp_rl import keys
 from pfp_rl.envs.bev import CLASSES, EGO, OBSTACLE, OFF_ROAD, VEHICLE, BEVSpec
 from pfp_rl.model import LatentSampler, PFPModel
+from pfp_rl.models.decoders import FutureDecoders
 
-PREDICTIONS: tuple[str, ...] = ("segmentation", "depth", "flow")
+PREDICTIONS: tuple[str, ...] = FutureDecoders.HEADS
 # What SceneReward measured at each step, kept in the observation (drive metrics, pictures).
 IMAGINED = "imagined"
 COLLISION_RISK = (IMAGINED, "collision_risk")
