@@ -232,5 +232,5 @@ def load_model(
     model = build_model(stored, latent_source=latent_source)  # type: ignore[arg-type]
     load_state(model, payload["model"], source=str(path))
     if payload["extra"].get("perception_frozen"):
-        model.parts["perception"].freeze_semantic()
+        model.freeze_perception()
     return model.to(device or "cpu").eval()

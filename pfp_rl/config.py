@@ -206,16 +206,30 @@ class FutureConfig:
         _check(self.action_dim >= 1, f"future.action_dim must be >= 1, got {self.action_dim}.")
 
 
+PresentPath = Literal["none", "repeat", "warp"]
+PRESENT_PATHS: tuple[str, ...] = ("none", "repeat", "warp")
+
+
 @dataclass(frozen=True)
 class DecoderConfig:
     """Segmentation / depth / flow decoders (appendix A.2)."""
 
     channels: tuple[int, int, int] = (32, 32, 16)
     """Two upsampling convolutions and one convolution (paper: 32, 32, 16)."""
+    present_path: str = "none"
+    """Our departure (``pfp_rl.models.present_path``): ``"none"`` decodes the future from g alone (the
+    paper); ``"repeat"`` adds g's decoding to the present frame's single-frame prediction; ``"warp"``
+    also moves that prediction along the predicted flow."""
+    pinned_class: int = -1
+    """With ``present_path="warp"``: a class that never moves in the view (the ego, 4), or -1 for none."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
         _check(len(self.channels) == 3, f"decoder.channels must have 3 entries, got {self.channels!r}.")
+        _check(self.present_path in PRESENT_PATHS,
+               f"Unknown decoder.present_path {self.present_path!r}; expected one of {PRESENT_PATHS}.")
+        _check(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
+               f"decoder.pinned_class must be a class index or -1 (none), got {self.pinned_class!r}.")
 
 
 @dataclass(frozen=True)
@@ -228,8 +242,17 @@ class ControlConfig:
     """Shared dense layers (the paper's first dense layers)."""
     branch: tuple[int, ...] = (128, 64, 32, 16)
     """Dense layers of each command branch, followed by a final layer to 4 outputs."""
+    speed_offset: float = 0.0
+    """m/s added to the speed output: the expert data's mean speed (0 = the paper's raw units)."""
+    speed_scale: float = 1.0
+    """m/s per unit of the speed and acceleration outputs, and the unit of their errors in the control
+    loss: the expert data's speed std (1 = the paper's raw units)."""
+    steering_scale: float = 1.0
+    """rad per unit of the steering and steering-rate outputs and of their loss errors: the data's std."""
 
     def __post_init__(self) -> None:
+        for name in ("speed_scale", "steering_scale"):
+            _check(getattr(self, name) > 0, f"control.{name} must be > 0, got {getattr(self, name)}.")
         _positive_ints("control.conv_channels", self.conv_channels)
         _positive_ints("control.trunk", self.trunk, allow_empty=True)
         _positive_ints("control.branch", self.branch, allow_empty=True)

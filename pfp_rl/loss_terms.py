@@ -107,11 +107,17 @@ def control_loss(
     speed_target: Tensor,
     steer_target: Tensor,
     gamma: float,
+    *,
+    speed_scale: float = 1.0,
+    steering_scale: float = 1.0,
 ) -> Tensor:
     """The paper's control loss: discounted squared error of a linear extrapolation of the outputs.
 
-    ``L_c = sum_{i<N_c} gamma^i [(v_{t+i} - (v_hat + i vdot_hat))^2 + (theta_{t+i} - (theta_hat + i thetadot_hat))^2]``,
+    ``L_c = sum_{i<N_c} gamma^i [(v_{t+i} - (v_hat + i vdot_hat))^2 / s_v^2 + (theta_{t+i} - (theta_hat + i thetadot_hat))^2 / s_theta^2]``,
     with ``speed_target[..., i, :] = v_{t+i}`` (``i = 0`` is the present frame), likewise steering.
+    The scales ``s_v``, ``s_theta`` (our addition; the paper's loss is ``s = 1``, raw m/s and rad) put
+    both errors in the data's units: with the data's standard deviations a prediction of the mean
+    costs about 1 per step, whatever the scenario's speeds.
 
     Shapes:
         speed_hat, accel_hat, steer_hat, steer_rate_hat [*, 1];
@@ -120,7 +126,8 @@ def control_loss(
     steps = torch.arange(speed_target.shape[-2], device=speed_target.device, dtype=speed_target.dtype)[:, None]
     speed_error = speed_target - (speed_hat.unsqueeze(-2) + steps * accel_hat.unsqueeze(-2))
     steer_error = steer_target - (steer_hat.unsqueeze(-2) + steps * steer_rate_hat.unsqueeze(-2))
-    return discounted_sum((speed_error.square() + steer_error.square()).squeeze(-1), gamma)
+    squared = (speed_error / speed_scale).square() + (steer_error / steering_scale).square()
+    return discounted_sum(squared.squeeze(-1), gamma)
 
 
 def diagonal_gaussian_kl(loc_q: Tensor, scale_q: Tensor, loc_p: Tensor, scale_p: Tensor) -> Tensor:

@@ -104,7 +104,8 @@ def _check_output(value: Tensor, key: NestedKey, expected: tuple[int, ...], *, h
 
 
 def _control_term(
-    loss: LossModule, td: TensorDictBase, *, speed: Tensor, steering: Tensor, gamma: float
+    loss: LossModule, td: TensorDictBase, *, speed: Tensor, steering: Tensor, gamma: float,
+    speed_scale: float, steering_scale: float,
 ) -> Tensor:
     """Mean over the batch of :func:`control_loss` on the actor's outputs already written in ``td``."""
     tk, batch = loss.tensor_keys, tuple(td.batch_size)
@@ -114,7 +115,8 @@ def _control_term(
         value = _get(td, key, name, written_by="The actor's output")
         _check_output(value, key, (*batch, 1), hint="Control outputs hold one value per sample: [*batch, 1].")
         outputs.append(value)
-    return control_loss(*outputs, speed, steering, gamma).mean()
+    return control_loss(*outputs, speed, steering, gamma, speed_scale=speed_scale,
+                        steering_scale=steering_scale).mean()
 
 
 def _check_weights(*, fractions: dict[str, float], weights: dict[str, float]) -> None:
@@ -122,6 +124,11 @@ def _check_weights(*, fractions: dict[str, float], weights: dict[str, float]) ->
         _require(0 < value <= 1, f"{name} must be in (0, 1], got {value}.")
     for name, value in weights.items():
         _require(value >= 0, f"{name} must be >= 0, got {value}.")
+
+
+def _check_scales(**scales: float) -> None:
+    for name, value in scales.items():
+        _require(value > 0, f"{name} must be > 0 (the unit of the control errors), got {value}.")
 
 
 class PFPLoss(LossModule):
@@ -151,6 +158,8 @@ class PFPLoss(LossModule):
             lambda_d, lambda_f, lambda_fp, lambda_p, gamma_c, lambda_c (defaults are the paper's).
         top_k_ratio: fraction of hardest pixels kept by the top-k cross-entropy (not in the paper).
         flow_huber_delta: Huber threshold of the flow loss, in pixels (not in the paper).
+        control_speed_scale, control_steering_scale: units of the control errors (m/s, rad); 1 is the
+            paper's raw loss, the data's standard deviations normalise it (``config.control``).
 
     Shapes:
         input batch ``[*]``: ``"pixels"`` [*, S, 3, H, W], ``("labels", "segmentation")`` [*, S, H, W],
@@ -212,6 +221,8 @@ class PFPLoss(LossModule):
         lambda_control: float = 1.0,
         top_k_ratio: float = 0.25,
         flow_huber_delta: float = 1.0,
+        control_speed_scale: float = 1.0,
+        control_steering_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if not callable(getattr(model, "with_latent_source", None)):
@@ -230,6 +241,8 @@ class PFPLoss(LossModule):
                          lambda_probabilistic=lambda_probabilistic, lambda_control=lambda_control),
         )
         _require(flow_huber_delta > 0, f"flow_huber_delta must be > 0, got {flow_huber_delta}.")
+        _check_scales(control_speed_scale=control_speed_scale, control_steering_scale=control_steering_scale)
+        self.control_speed_scale, self.control_steering_scale = control_speed_scale, control_steering_scale
         self.model = model.with_latent_source("future")
         self.past_frames, self.future_frames, self.control_horizon = past_frames, future_frames, control_horizon
         self.gamma_future, self.gamma_control = gamma_future, gamma_control
@@ -240,12 +253,15 @@ class PFPLoss(LossModule):
 
     @classmethod
     def from_config(cls, model: TensorDictModuleBase, config: PFPConfig) -> PFPLoss:
-        """The loss with the time needs of ``config.data`` and the weights of ``config.loss``."""
+        """The loss with the time needs of ``config.data``, the weights of ``config.loss`` and the control
+        units of ``config.control``."""
         return cls(
             model,
             past_frames=config.data.past_frames,
             future_frames=config.data.future_frames,
             control_horizon=config.data.control_horizon,
+            control_speed_scale=config.control.speed_scale,
+            control_steering_scale=config.control.steering_scale,
             **dataclasses.asdict(config.loss),
         )
 
@@ -301,8 +317,9 @@ class PFPLoss(LossModule):
             loss_depth=fp * self.lambda_depth * horizon(dep),
             loss_flow=fp * self.lambda_flow * horizon(flo),
             loss_kl=self.lambda_probabilistic * self._kl(td, like=logits),
-            loss_control=self.lambda_control * _control_term(self, td, speed=speed, steering=steering,
-                                                              gamma=self.gamma_control),
+            loss_control=self.lambda_control * _control_term(
+                self, td, speed=speed, steering=steering, gamma=self.gamma_control,
+                speed_scale=self.control_speed_scale, steering_scale=self.control_steering_scale),
             batch_size=[],
         )
 
@@ -338,6 +355,8 @@ class ConditionalImitationLoss(LossModule):
         control_horizon: N_c, frames of the control loss.
         gamma_control: discount gamma_c in (0, 1].
         lambda_control: weight lambda_c >= 0.
+        speed_scale, steering_scale: units of the errors (m/s, rad), see
+            :func:`pfp_rl.loss_terms.control_loss`; 1 = the paper's raw loss.
 
     Shapes:
         input batch ``[*]``: ``"speed"``, ``"steering"`` [*, S, 1] with S >= present_index + N_c;
@@ -381,8 +400,12 @@ class ConditionalImitationLoss(LossModule):
         control_horizon: int,
         gamma_control: float = 0.7,
         lambda_control: float = 1.0,
+        speed_scale: float = 1.0,
+        steering_scale: float = 1.0,
     ) -> None:
         super().__init__()
+        _check_scales(speed_scale=speed_scale, steering_scale=steering_scale)
+        self.speed_scale, self.steering_scale = speed_scale, steering_scale
         _require(present_index >= 0, f"present_index must be >= 0, got {present_index}.")
         _require(control_horizon >= 1, f"control_horizon must be >= 1, got {control_horizon}.")
         _check_weights(fractions=dict(gamma_control=gamma_control), weights=dict(lambda_control=lambda_control))
@@ -399,5 +422,6 @@ class ConditionalImitationLoss(LossModule):
         speed = _frames(td, tk.speed, "speed", **window)
         steering = _frames(td, tk.steering, "steering", **window)
         td = self.actor(td)
-        loss = _control_term(self, td, speed=speed, steering=steering, gamma=self.gamma_control)
+        loss = _control_term(self, td, speed=speed, steering=steering, gamma=self.gamma_control,
+                             speed_scale=self.speed_scale, steering_scale=self.steering_scale)
         return TensorDict(loss_control=self.lambda_control * loss, batch_size=[])

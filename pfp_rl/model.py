@@ -38,7 +38,8 @@ from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
 from pfp_rl.models.dynamics import Dynamics
 from pfp_rl.models.future import FuturePredictor
-from pfp_rl.models.perception import PerceptionEncoder
+from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
+from pfp_rl.models.present_path import PresentAnchoredDecoders
 
 LatentSource = Literal["future", "present", "none"]
 LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
@@ -176,6 +177,12 @@ class PFPModel(TensorDictSequential):
     def probabilistic(self) -> bool:
         return self.config.distribution.probabilistic
 
+    def freeze_perception(self) -> None:
+        """Freeze the pre-trained perception: the semantic branch and, with a present path, its heads."""
+        self._parts["perception"].freeze_semantic()
+        if "present_heads" in self._parts:
+            self._parts["present_heads"].freeze()
+
     def with_latent_source(self, source: LatentSource) -> PFPModel:
         """A view of this model, sharing every weight, that draws the latent from ``source``.
 
@@ -289,16 +296,22 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
         )
     stages.append(LatentSampler(source, latent_dim=config.distribution.latent_dim))
     rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])
+    decoders, decoder_keys = parts["decoders"], [FUTURE_FEATURES]
+    dec = config.decoder
+    if dec.present_path != "none":
+        decoders = PresentAnchoredDecoders(
+            parts["decoders"], parts["present_heads"], semantic_channels=parts["perception"].semantic_channels,
+            present_index=data.present_index, warp=dec.present_path == "warp",
+            pinned_class=None if dec.pinned_class < 0 else dec.pinned_class)
+        decoder_keys = [FUTURE_FEATURES, keys.FEATURES]
     stages += [
         TensorDictModule(
             FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
             in_keys=rollout_keys,
             out_keys=[FUTURE_FEATURES],
         ),
-        TensorDictModule(
-            parts["decoders"], in_keys=[FUTURE_FEATURES],
-            out_keys=[keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW],
-        ),
+        TensorDictModule(decoders, in_keys=decoder_keys,
+                         out_keys=[keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW]),
         TensorDictModule(
             PresentControl(parts["control"], present_index=data.present_index),
             in_keys=[keys.DYNAMICS, keys.COMMAND],
@@ -335,10 +348,17 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
         c_d, latent_dim=dist.latent_dim, layers=config.future.layers, residual_convs=config.future.residual_convs,
         action_dim=config.future.action_dim if config.future.action_conditioning else 0,
     )
-    parts["decoders"] = FutureDecoders(c_d, num_classes=data.num_classes, channels=tuple(config.decoder.channels),
+    dec = config.decoder
+    parts["decoders"] = FutureDecoders(c_d, num_classes=data.num_classes, channels=tuple(dec.channels),
                                        output_size=tuple(data.image_size))
-    parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=config.control.conv_channels,
-                                   trunk=config.control.trunk, branch=config.control.branch)
+    if dec.present_path != "none":
+        parts["present_heads"] = SingleFrameHeads(perception.semantic_channels, num_classes=data.num_classes,
+                                                  channels=tuple(dec.channels), output_size=tuple(data.image_size))
+        PresentAnchoredDecoders.zero_corrections(parts["decoders"], warp=dec.present_path == "warp")
+    ctl = config.control
+    parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
+                                   trunk=ctl.trunk, branch=ctl.branch, speed_offset=ctl.speed_offset,
+                                   speed_scale=ctl.speed_scale, steering_scale=ctl.steering_scale)
     return parts
 
 

@@ -3,8 +3,10 @@
 The paper pre-trains its scene-understanding encoder on image datasets to predict segmentation and
 depth, then uses it frozen. Here the semantic branch of :class:`~pfp_rl.models.perception.
 PerceptionEncoder` learns the same two tasks on the individual frames of our expert sequences, with
-throw-away :class:`~pfp_rl.models.perception.SingleFrameHeads`, the top-k cross-entropy and the
-scale-invariant depth loss of the full model.
+:class:`~pfp_rl.models.perception.SingleFrameHeads`, the top-k cross-entropy and the scale-invariant
+depth loss of the full model. The heads are thrown away (the paper), or, for a model with a present
+path (``decoder.present_path``), they are the model's own ``"present_heads"`` and are frozen with it.
+:func:`single_frame_iou` measures the result on held-out frames.
 """
 from __future__ import annotations
 
@@ -16,10 +18,47 @@ from tensordict import TensorDictBase
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.loss_terms import scale_invariant_depth_loss, top_k_cross_entropy
+from pfp_rl.metrics import iou
 from pfp_rl.model import PFPModel
 from pfp_rl.models.perception import SingleFrameHeads
 
-__all__ = ["pretrain_perception"]
+__all__ = ["pretrain_perception", "single_frame_iou"]
+
+
+def _heads(model: PFPModel, device) -> SingleFrameHeads:
+    """The model's own present-frame heads, or throw-away ones for the paper's model."""
+    if "present_heads" in model.parts:
+        return model.parts["present_heads"]
+    config = model.config
+    return SingleFrameHeads(
+        model.parts["perception"].semantic_channels, num_classes=config.data.num_classes,
+        channels=tuple(config.decoder.channels), output_size=tuple(config.data.image_size),
+    ).to(device)
+
+
+@torch.no_grad()
+def single_frame_iou(model: PFPModel, heads: SingleFrameHeads, batches: list[TensorDictBase], *,
+                     device: torch.device | str = "cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-class IoU and mIoU of the single-frame segmentation on every frame of ``batches``.
+
+    Pooled over all frames (as Table 1's mIoU); classes absent from both prediction and labels are NaN.
+
+    Returns:
+        (per-class IoU [K], mIoU over the classes present)
+    """
+    encoder, k = model.parts["perception"], model.config.data.num_classes
+    was_training = (encoder.training, heads.training)
+    encoder.eval()
+    heads.eval()
+    predicted, labels = [], []
+    for batch in batches:
+        frames = batch.get(keys.PIXELS).flatten(0, 1).to(device)
+        predicted.append(heads(encoder.encode_frames(frames))[0].argmax(-3).cpu())
+        labels.append(batch.get(keys.SEGMENTATION).flatten(0, 1))
+    encoder.train(was_training[0])
+    heads.train(was_training[1])
+    target = torch.cat(labels)
+    return iou(torch.cat(predicted), target.clamp_min(0), k, valid=target >= 0)
 
 
 def pretrain_perception(
@@ -33,6 +72,8 @@ def pretrain_perception(
     callback: Callable[[int, dict[str, float]], None] | None = None,
     freeze: bool = True,
     frames_per_sequence: int = 2,
+    eval_batches: list[TensorDictBase] | None = None,
+    eval_every: int = 0,
 ) -> dict[str, float]:
     """Train the perception encoder's semantic branch on single frames, then freeze it.
 
@@ -42,19 +83,21 @@ def pretrain_perception(
             depth labels [B, S, ...]; every frame is used as an independent image.
         steps: optimisation steps (Adam).
         callback: called as ``callback(step, losses)`` after each step (progress, logging).
-        freeze: freeze the branch at the end (:meth:`PerceptionEncoder.freeze_semantic`).
+        freeze: freeze the branch (and the model's present heads) at the end
+            (:meth:`PFPModel.freeze_perception`).
         frames_per_sequence: random frames taken from each sampled sequence (consecutive frames
             are nearly identical, so more would cost time and add little).
+        eval_batches, eval_every: every ``eval_every`` steps (and after the last), the held-out
+            :func:`single_frame_iou` on ``eval_batches`` is added to the callback's losses as
+            ``pretrain_miou`` (the pre-training curve).
 
     Returns:
-        The last step's losses, ``{"pretrain_segmentation": ..., "pretrain_depth": ...}``.
+        The last step's losses, ``{"pretrain_segmentation": ..., "pretrain_depth": ...}`` (and
+        ``pretrain_miou`` with ``eval_batches``).
     """
     config: PFPConfig = model.config
     encoder = model.parts["perception"]
-    heads = SingleFrameHeads(
-        encoder.semantic_channels, num_classes=config.data.num_classes, channels=tuple(config.decoder.channels),
-        output_size=tuple(config.data.image_size),
-    ).to(device)
+    heads = _heads(model, device)
     params = list(encoder.semantic.parameters()) + list(heads.parameters())
     optimizer = torch.optim.Adam(params, lr=lr)
     encoder.train()
@@ -85,8 +128,10 @@ def pretrain_perception(
         torch.nn.utils.clip_grad_norm_(params, grad_clip)
         optimizer.step()
         losses = {"pretrain_segmentation": seg_loss.item(), "pretrain_depth": depth_loss.item()}
+        if eval_batches and (step == steps or (eval_every and step % eval_every == 0)):
+            losses["pretrain_miou"] = float(single_frame_iou(model, heads, eval_batches, device=device)[1])
         if callback is not None:
             callback(step, losses)
     if freeze:
-        encoder.freeze_semantic()
+        model.freeze_perception()
     return losses

@@ -263,7 +263,7 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
         check_same_config(checkpoint_config(payload, source=str(ckpt_path)), config, source=str(ckpt_path))
         load_state(model, payload["model"], source=str(ckpt_path))
         if payload["extra"].get("perception_frozen"):
-            model.parts["perception"].freeze_semantic()
+            model.freeze_perception()
     elif ckpt_path.exists():
         raise CheckpointError(f"{str(out)!r} already holds a run ({ckpt_path}); pass --resume to continue it or "
                               f"choose another --out folder.")
@@ -281,13 +281,14 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
         def on_step(step: int, losses: dict[str, float]) -> None:
             bar.update(1)
             bar.set_postfix({k.removeprefix("pretrain_"): f"{v:.3f}" for k, v in losses.items()})
-            if step % tc.log_every == 0:
+            if step % tc.log_every == 0 or "pretrain_miou" in losses:
                 loggers.log("pretrain", losses, step)
 
         _reseed(step_seed(tc.seed, info.rank, 0, phase=1))
         # Every rank pre-trains on its own batches; rank 0's weights are then broadcast.
         pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.lr, grad_clip=tc.grad_clip,
-                            device=device, callback=on_step)
+                            device=device, callback=on_step, eval_batches=eval_batches if main else None,
+                            eval_every=tc.eval_every)
         bar.close()
         if info.distributed:
             import torch.distributed as dist

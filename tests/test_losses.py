@@ -112,6 +112,35 @@ def test_control_loss_two_steps():
     torch.testing.assert_close(out, torch.tensor([0.05 + 0.7 * 0.26]))
 
 
+def test_control_loss_normalised_by_the_data_scales():
+    # same case, errors in units of s_v = 2 m/s and s_theta = 0.1 rad:
+    # i=0: (0.2 / 2)^2 + (0.1 / 0.1)^2 = 1.01; i=1: (0.5 / 2)^2 + (0.1 / 0.1)^2 = 1.0625; 1.01 + 0.7 * 1.0625
+    out = control_loss(
+        torch.tensor([[1.0]]), torch.tensor([[0.5]]), torch.tensor([[0.1]]), torch.tensor([[-0.1]]),
+        torch.tensor([[[1.2], [1.0]]]), torch.tensor([[[0.0], [0.1]]]), 0.7, speed_scale=2.0, steering_scale=0.1,
+    )
+    torch.testing.assert_close(out, torch.tensor([1.01 + 0.7 * 1.0625]))
+
+
+def test_control_head_answers_in_physical_units_of_the_config():
+    cfg = PFPConfig.preset("debug")
+    scaled = cfg.replace(control={"speed_offset": 6.0, "speed_scale": 2.0, "steering_scale": 0.2})
+    raw, normalised = build_model(cfg).parts["control"], build_model(scaled).parts["control"]
+    normalised.load_state_dict(raw.state_dict())  # same weights: the units are not in the checkpoint
+    z = torch.randn(3, cfg.dynamics.out_channels, 8, 8)
+    expected = raw.eval()(z, torch.zeros(3, dtype=torch.long)) * torch.tensor([2.0, 2.0, 0.2, 0.2])
+    expected[:, 0] += 6.0
+    torch.testing.assert_close(normalised.eval()(z, torch.zeros(3, dtype=torch.long)), expected)
+
+
+def test_pfp_loss_takes_the_control_units_from_the_config():
+    cfg = PFPConfig.preset("debug").replace(control={"speed_scale": 2.5, "steering_scale": 0.3})
+    loss = PFPLoss.from_config(build_model(cfg), cfg)
+    assert (loss.control_speed_scale, loss.control_steering_scale) == (2.5, 0.3)
+    with pytest.raises(ValueError, match="speed_scale must be > 0"):
+        ConditionalImitationLoss(loss.model, present_index=0, control_horizon=2, speed_scale=0.0)
+
+
 def test_kl_zero_for_equal_and_closed_form():
     loc, scale = torch.randn(3, 4), torch.rand(3, 4) + 0.1
     torch.testing.assert_close(diagonal_gaussian_kl(loc, scale, loc, scale), torch.zeros(3))

@@ -199,6 +199,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if "segmentation" not in outputs:
             raise ValueError(f"outputs must include 'segmentation' (the reward reads it), got {tuple(outputs)}.")
         cfg = model.config
+        if cfg.decoder.present_path != "none":
+            raise ValueError(
+                f"PFPWorldModelEnv imagines step by step from g alone; this model decodes through its present "
+                f"frame (decoder.present_path={cfg.decoder.present_path!r}), which imagined steps do not carry yet. "
+                f"Use a model built with decoder.present_path='none' (as the shipped planner checkpoint is).")
         outputs = tuple(o for o in PREDICTIONS if o in outputs)
         if device is None:
             device = next(model.parameters()).device

@@ -35,6 +35,9 @@ class ControlHead(nn.Module):
         conv_channels: stride-2 convolutions (paper: 64, 32).
         trunk: shared dense layers.
         branch: dense layers of each command branch, before the final layer to 4 outputs.
+        speed_offset, speed_scale, steering_scale: the outputs are ``offset + scale * branch output``
+            (speed and acceleration in speed units, steering and its rate in steering units), so the
+            network works in the data's normalised units and answers in m/s and rad. Defaults: raw.
 
     Shapes:
         z: [*, C_d, h, w], command: [*] int64 -> [*, 4] (speed, acceleration, steering, steering_rate)
@@ -42,9 +45,13 @@ class ControlHead(nn.Module):
 
     def __init__(
         self, in_channels: int, *, num_commands: int, conv_channels: tuple[int, ...], trunk: tuple[int, ...],
-        branch: tuple[int, ...],
+        branch: tuple[int, ...], speed_offset: float = 0.0, speed_scale: float = 1.0, steering_scale: float = 1.0,
     ) -> None:
         super().__init__()
+        # Not persistent: the values come from the config, and checkpoints stay as they were.
+        self.register_buffer("output_offset", torch.tensor([speed_offset, 0.0, 0.0, 0.0]), persistent=False)
+        self.register_buffer("output_scale", torch.tensor([speed_scale, speed_scale, steering_scale, steering_scale]),
+                             persistent=False)
         convs: list[nn.Module] = []
         previous = in_channels
         for c in conv_channels:
@@ -62,7 +69,8 @@ class ControlHead(nn.Module):
         """Outputs of every branch: [*, C_d, h, w] -> [*, num_commands, 4]."""
         flat, lead = flatten_batch(z, 3)
         shared = self.trunk(self.encoder(flat))
-        return unflatten_batch(torch.stack([b(shared) for b in self.branches], dim=1), lead)
+        outputs = torch.stack([b(shared) for b in self.branches], dim=1) * self.output_scale + self.output_offset
+        return unflatten_batch(outputs, lead)
 
     def forward(self, z: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
         lead = z.shape[:-3]

@@ -97,8 +97,11 @@ class FutureDecoders(nn.Module):
     def forward(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         return self.decode(g, self.HEADS)
 
-    def decode(self, g: torch.Tensor, heads: tuple[str, ...]) -> tuple[torch.Tensor, ...]:
+    def decode(self, g: torch.Tensor, heads: tuple[str, ...], *, positive_depth: bool = True) -> tuple[torch.Tensor, ...]:
         """Only the named heads (a subset of :attr:`HEADS`, in that order), sharing one upsampling.
+
+        ``positive_depth=False`` returns the depth head's raw output, before :class:`PositiveDepth`
+        (a log-depth correction for :class:`~pfp_rl.models.present_path.PresentAnchoredDecoders`).
 
         Shapes:
             g: [*, C_d, h, w] -> one [*, C_head, H, W] per name in ``heads``
@@ -111,7 +114,8 @@ class FutureDecoders(nn.Module):
         outputs = []
         for name in heads:
             if name == "depth":
-                y = self.depth[1](self.depth[0].decode_upsampled(x))
+                y = self.depth[0].decode_upsampled(x)
+                y = self.depth[1](y) if positive_depth else y
             else:
                 y = getattr(self, name).decode_upsampled(x)
             outputs.append(unflatten_batch(y, lead))

@@ -138,6 +138,9 @@ class PerceptionEncoder(nn.Module):
 class SingleFrameHeads(nn.Module):
     """Single-frame segmentation and depth decoders for pre-training the semantic branch.
 
+    Thrown away after pre-training in the paper's model; kept, frozen, as the present frame's
+    prediction by :class:`~pfp_rl.models.present_path.PresentAnchoredDecoders`.
+
     Shapes:
         features: [N, C_sem, h, w] -> (segmentation logits [N, K, H, W], depth [N, 1, H, W] > 0)
     """
@@ -151,3 +154,13 @@ class SingleFrameHeads(nn.Module):
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.segmentation(features), self.depth(features)
+
+    def freeze(self) -> None:
+        """Freeze the (pre-trained) heads with the semantic branch; BatchNorm stays in eval mode."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self._frozen = True
+        self.eval()
+
+    def train(self, mode: bool = True) -> SingleFrameHeads:
+        return super().train(mode and not getattr(self, "_frozen", False))

@@ -1,0 +1,141 @@
+"""A present-frame path into the future decoders (our departure from the paper, issue 11).
+
+The paper decodes every future frame from the future feature g alone, so its decoders must redraw the
+whole scene from an 8x8 (cpu preset) state: measured, even decoders trained only to reproduce the
+present frame stayed below *Repeat frame*. :class:`PresentAnchoredDecoders` anchors the prediction on
+the present frame instead:
+
+- the present frame's segmentation logits and depth come from the pre-trained single-frame heads
+  (:class:`~pfp_rl.models.perception.SingleFrameHeads`) on its semantic features;
+- with ``warp=True`` they are pushed, step by step, along the flow that the flow decoder predicts for
+  each future frame (:func:`backward_warp`), so the scene scrolls and cars move;
+- the paper's decoders on g add a correction: to the logits, and to the log-depth.
+
+The correction heads and (with ``warp``) the flow head start at zero, so at step 0 every future frame
+is exactly the present frame's own prediction: training starts at Repeat frame (of the perception's
+labels) instead of from blobs. The ego sits at a fixed pixel of an ego-centred view, so its flow is 0;
+``pinned_class`` (the ego) scales the warping flow by ``1 - p(class)`` of the present frame, which the
+model knows from its own segmentation, so a smeared flow does not carry the ego away over 10 steps.
+
+The flow used to reach frame t+i is the flow predicted *for* frame t+i (its displacement to t+i+1):
+the present frame's own flow is not among the predictions, and under smooth motion consecutive flows
+are nearly equal. Backward warping samples each target pixel at ``p - flow(p)``, which is exact for
+uniform motion and differentiable in the flow.
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pfp_rl.models.decoders import FutureDecoders
+from pfp_rl.models.perception import SingleFrameHeads
+
+__all__ = ["PresentAnchoredDecoders", "backward_warp"]
+
+
+def backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """``out[p] = image[p - flow[p]]``, bilinear, edge pixels repeated outside the image.
+
+    Moves the content of ``image`` by ``flow`` pixels when the flow is uniform; the flow is read at
+    the target pixel (the usual backward-warping approximation of a forward flow).
+
+    Args:
+        image: maps to move.
+        flow: displacement in pixels, channel 0 = column (x), channel 1 = row (y), as the flow labels.
+
+    Shapes:
+        image [*, C, H, W], flow [*, 2, H, W] -> [*, C, H, W]
+
+    Examples:
+        >>> image = torch.zeros(1, 1, 4, 4); image[..., 1, 1] = 1.0
+        >>> flow = torch.zeros(1, 2, 4, 4); flow[:, 0] = 2.0  # two pixels to the right
+        >>> backward_warp(image, flow)[0, 0, 1].tolist()
+        [0.0, 0.0, 0.0, 1.0]
+    """
+    if flow.shape[-3] != 2 or flow.shape[-2:] != image.shape[-2:] or flow.shape[:-3] != image.shape[:-3]:
+        raise ValueError(f"backward_warp needs image [*, C, H, W] and flow [*, 2, H, W] of the same * and (H, W); "
+                         f"got image {tuple(image.shape)} and flow {tuple(flow.shape)}.")
+    lead = image.shape[:-3]
+    x, f = image.reshape(-1, *image.shape[-3:]), flow.reshape(-1, *flow.shape[-3:])
+    h, w = x.shape[-2:]
+    rows = torch.arange(h, device=x.device, dtype=f.dtype)[:, None].expand(h, w)
+    cols = torch.arange(w, device=x.device, dtype=f.dtype)[None, :].expand(h, w)
+    # pixel centres in grid_sample's [-1, 1] coordinates (align_corners=False)
+    gx = (cols - f[:, 0] + 0.5) * (2.0 / w) - 1.0
+    gy = (rows - f[:, 1] + 0.5) * (2.0 / h) - 1.0
+    out = F.grid_sample(x, torch.stack([gx, gy], -1).to(x.dtype), mode="bilinear", padding_mode="border",
+                        align_corners=False)
+    return out.reshape(*lead, *out.shape[-3:])
+
+
+def _zero_(layer: nn.Conv2d) -> None:
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+
+
+class PresentAnchoredDecoders(nn.Module):
+    """Future segmentation, depth and flow as the present frame's prediction, warped and corrected.
+
+    Args:
+        decoders: the paper's decoders on g; their segmentation and depth outputs become corrections
+            (final layers zero-initialised by :meth:`zero_corrections`), their flow output is the
+            predicted flow.
+        present_heads: single-frame segmentation and depth heads on the semantic features (the ones
+            perception pre-training trains, :func:`pfp_rl.pretrain.pretrain_perception`).
+        semantic_channels: the first channels of the perception features that the heads read.
+        present_index: t, the present frame's index in the sequence.
+        warp: move the present prediction along the predicted flow (else it is only repeated).
+        pinned_class: a class whose pixels never move in the view (the ego), or None.
+
+    Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
+    ``"present_heads"``).
+
+    Shapes:
+        g [*, N_f, C_d, h, w], features [*, S, C, h, w] -> (segmentation logits [*, N_f, K, H, W],
+        depth [*, N_f, 1, H, W] > 0, flow [*, N_f, 2, H, W] in pixels)
+    """
+
+    MIN_DEPTH = 1e-2
+    """Metres; the floor of :class:`~pfp_rl.models.decoders.PositiveDepth` (the depth loss takes the log)."""
+
+    def __init__(self, decoders: FutureDecoders, present_heads: SingleFrameHeads, *, semantic_channels: int,
+                 present_index: int, warp: bool, pinned_class: int | None = None) -> None:
+        super().__init__()
+        self.decoders, self.present_heads = decoders, present_heads
+        self.semantic_channels, self.present_index = semantic_channels, present_index
+        self.warp, self.pinned_class = warp, pinned_class
+
+    @staticmethod
+    def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
+        """Zero the final layers of the correction heads (and of the flow head with ``warp``), once, when
+        the model is built: the future frames then start as the present frame's prediction."""
+        _zero_(decoders.segmentation.head)
+        _zero_(decoders.depth[0].head)
+        if warp:
+            _zero_(decoders.flow.head)
+
+    def present(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The present frame's own prediction: [*, S, C, h, w] -> (logits [*, K, H, W], log-depth [*, 1, H, W])."""
+        logits, depth = self.present_heads(features[..., self.present_index, : self.semantic_channels, :, :])
+        return logits, depth.log()
+
+    def forward(self, g: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        logits, log_depth = self.present(features)
+        seg_correction, depth_correction, flow = self.decoders.decode(g, FutureDecoders.HEADS, positive_depth=False)
+        state = torch.cat([logits, log_depth], dim=-3)  # [*, K + 1, H, W]
+        n_f, k = g.shape[-4], logits.shape[-3]
+        if not self.warp:
+            anchored = state.unsqueeze(-4).expand(*state.shape[:-3], n_f, *state.shape[-3:])
+        else:
+            keep = 1.0
+            if self.pinned_class is not None:
+                keep = 1.0 - logits.softmax(-3)[..., self.pinned_class : self.pinned_class + 1, :, :]
+            steps = []
+            for i in range(n_f):
+                state = backward_warp(state, flow[..., i, :, :, :] * keep)
+                steps.append(state)
+            anchored = torch.stack(steps, dim=-4)
+        segmentation = anchored[..., :k, :, :] + seg_correction
+        depth = (anchored[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
+        return segmentation, depth, flow

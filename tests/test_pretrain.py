@@ -1,0 +1,46 @@
+"""Perception pre-training (issue 11): long enough to see every class, the model's own heads kept."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from pfp_rl.config import PFPConfig
+from pfp_rl.data import collect_expert_data
+from pfp_rl.envs.bev import CLASSES
+from pfp_rl.model import build_model
+from pfp_rl.pretrain import pretrain_perception, single_frame_iou
+from pfp_rl.sources import MixedSequenceSource, fixed_batches, open_datasets
+
+
+@pytest.fixture(scope="module")
+def tiny_set(tmp_path_factory):
+    """Two 6 s intersection episodes at 32x32 (debug preset): cars, the ego, lanes, road, off-road."""
+    path = tmp_path_factory.mktemp("pretrain") / "intersection"
+    collect_expert_data(path, "intersection", 2, seed=3, image_size=(32, 32), duration=6, progress=False)
+    return path
+
+
+@pytest.mark.slow
+def test_regression_pretraining_reaches_every_class_of_a_tiny_set(tiny_set):
+    # 300 steps (the old cpu preset) left the vehicle and ego IoU at exactly 0 and froze it so.
+    cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "repeat"})
+    datasets = open_datasets([tiny_set], cfg)
+    torch.manual_seed(0)
+    sample = MixedSequenceSource(datasets, sequence_length=cfg.data.sequence_length, batch_size=4,
+                                 present_index=cfg.data.present_index, balanced=False)
+    model = build_model(cfg)
+    frames = fixed_batches(datasets, cfg, sequences=8, batch_size=8)
+    curve = []
+    pretrain_perception(model, sample, steps=1200, lr=3e-3, eval_batches=frames, eval_every=400,
+                        callback=lambda step, losses: curve.append(losses.get("pretrain_miou")))
+    per_class, mean = single_frame_iou(model, model.parts["present_heads"], frames)
+    present = {name: float(v) for name, v in zip(CLASSES, per_class) if not math.isnan(float(v))}
+    assert {"road", "lane_marking", "vehicle", "ego"} <= set(present), present
+    assert min(present.values()) > 0.05, present
+    reported = [m for m in curve if m is not None]
+    assert len(reported) == 3 and reported[-1] == pytest.approx(float(mean))
+    # frozen with the model: the heads are the model's own and no longer train
+    assert all(not p.requires_grad for p in model.parts["present_heads"].parameters())
+    assert all(not p.requires_grad for p in model.parts["perception"].semantic.parameters())
