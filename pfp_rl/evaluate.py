@@ -5,9 +5,13 @@ For every held-out sequence the model sees the T past frames and predicts N_f fu
 - **Table 1** (future prediction): segmentation mean IoU (↑, pooled over the data set per horizon),
   depth SILog (↓, per image, averaged), flow EPE (↓, per image, averaged) and M_perception, the mean
   % improvement over *Repeat frame*, the baseline that repeats the present frame's labels for every
-  future frame. Rows: Repeat frame; the model with one latent sample from the present distribution;
+  future frame. Rows: the baselines of :mod:`pfp_rl.baselines` (Repeat frame; constant motion, the
+  present frame warped along its last observed flow; the warp along the true future flows, an oracle
+  that uses future labels); the model with one latent sample from the present distribution;
   with the mean latent; best of N samples (per sequence and task, the sample closest to the truth
-  over the whole future: an oracle that rewards covering the true future).
+  over the whole future: an oracle that rewards covering the true future). Each row also has its
+  M_perception against constant motion (``m_perception_vs_constant_motion``), a baseline that moves;
+  the paper's M_perception against Repeat frame stays the headline.
 - **Table 2** (DDM, ↓): ``min_s d(Y, S_s) - E[d(S, S')]`` over N samples, d = 1 - IoU, SILog, EPE.
 - **Table 4** (control): speed and steering MAE balanced by steering bins, for the present frame
   and the control head's linear extrapolation to the next N_c - 1 frames.
@@ -28,6 +32,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
 
 from pfp_rl import keys
+from pfp_rl.baselines import BASELINE_LABELS, BASELINES, repeat_frame
 from pfp_rl.metrics import (
     PER_IMAGE_DISTANCES,
     balanced_control_mae,
@@ -44,26 +49,6 @@ __all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "f
 
 TASKS = ("segmentation", "depth", "flow")
 FRAME_RATE = 5.0  # Hz, as the collected data and the paper
-
-
-def repeat_frame(batch: TensorDictBase, *, present_index: int, future_frames: int) -> dict[str, torch.Tensor]:
-    """The Repeat-frame baseline: the present frame's labels as the prediction of every future frame.
-
-    Depth pixels without a valid present label get the image's median valid depth (the metrics take
-    the log of every pixel that is valid in the *future* label).
-
-    Shapes:
-        batch entries [B, S, ...] -> segmentation [B, N_f, H, W], depth [B, N_f, 1, H, W], flow [B, N_f, 2, H, W]
-    """
-    t = present_index
-    depth = batch.get(keys.DEPTH)[:, t]
-    valid = batch.get(keys.DEPTH_VALID)[:, t].bool()
-    # nanmedian is torch.median (the lower middle value) over the valid pixels; all-NaN rows -> 1 m
-    fill = torch.where(valid, depth, float("nan")).flatten(1).nanmedian(1).values.nan_to_num(1.0)
-    depth = torch.where(valid, depth, fill[:, None, None, None]).clamp_min(1e-3)
-    rep = lambda x: x.unsqueeze(1).expand(x.shape[0], future_frames, *x.shape[1:])  # noqa: E731
-    return {"segmentation": rep(batch.get(keys.SEGMENTATION)[:, t]), "depth": rep(depth),
-            "flow": rep(batch.get(keys.FLOW)[:, t])}
 
 
 def _per_image(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -130,7 +115,9 @@ def evaluate(
 
     Returns:
         A JSON-able dict: ``perception[method]`` (per-horizon lists of ``segmentation``, ``depth``,
-        ``flow``, ``m_perception`` and their ``mean`` over horizons), ``diversity`` (DDM per task),
+        ``flow``, ``m_perception`` (against Repeat frame), ``m_perception_vs_constant_motion`` and their
+        ``mean`` over horizons; methods: ``repeat_frame``, ``constant_motion``, ``warp_true_flow`` (an
+        oracle), ``sample``, ``mean_latent``, ``best_of_N``), ``diversity`` (DDM per task),
         ``control`` (balanced MAE per extrapolation step), ``present_entropy``.
     """
     if num_samples < 2:
@@ -142,7 +129,9 @@ def evaluate(
     model = model.to(device).eval()
     present = model.with_latent_source("present")
     best_name = f"best_of_{num_samples}"
-    methods = {name: _Accumulator() for name in ("repeat_frame", "sample", "mean_latent", best_name)}
+    # Constant motion needs the flow of a past frame before the present one (T >= 2).
+    baselines = {name: fn for name, fn in BASELINES.items() if name != "constant_motion" or t >= 1}
+    methods = {name: _Accumulator() for name in (*baselines, "sample", "mean_latent", best_name)}
     ddm: list[torch.Tensor] = []
     seg_targets, entropies, ctrl_pred, ctrl_true, ctrl_steer = [], [], [], [], []
     sequences = 0
@@ -152,7 +141,8 @@ def evaluate(
         target = {key: (v.cpu() if v is not None else None) for key, v in _targets(batch, t, n_f).items()}
         seg_targets.append(torch.where(target["segmentation_valid"], target["segmentation"], -1))
         sequences += batch.shape[0]
-        methods["repeat_frame"].add(repeat_frame(batch.cpu(), present_index=t, future_frames=n_f), target)
+        for name, baseline in baselines.items():
+            methods[name].add(baseline(batch.cpu(), present_index=t, future_frames=n_f), target)
 
         sampled = present(batch.expand(num_samples, *batch.batch_size).clone(False))
         samples = _prediction(sampled)  # [N, B, N_f, ...]
@@ -183,14 +173,9 @@ def evaluate(
 
     seg_target = torch.cat(seg_targets)
     perception = {name: acc.per_horizon(seg_target, k) for name, acc in methods.items()}
-    base = perception["repeat_frame"]
-    for scores in perception.values():
-        scores["m_perception"] = [_m_perception({task: scores[task][j] for task in TASKS},
-                                                {task: base[task][j] for task in TASKS}) for j in range(n_f)]
-    for scores in perception.values():
-        mean = {task: _nanmean(scores[task]) for task in TASKS}
-        mean["m_perception"] = _m_perception(mean, {task: _nanmean(base[task]) for task in TASKS})
-        scores["mean"] = mean
+    for suffix, reference in (("", "repeat_frame"), ("_vs_constant_motion", "constant_motion")):
+        if reference in perception:
+            _add_m_perception(perception, perception[reference], f"m_perception{suffix}")
     ddm_all = torch.cat(ddm)  # [sequences, N_f, 3]
     diversity = {task: ddm_all[..., i].nanmean(0).tolist() for i, task in enumerate(TASKS)}
     diversity["mean"] = {task: _nanmean(diversity[task]) for task in TASKS}
@@ -250,6 +235,16 @@ def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> t
     return torch.stack(out, -1)
 
 
+def _add_m_perception(perception: dict[str, dict], base: dict, key: str) -> None:
+    """Every method's M_perception against ``base`` as ``key``, per horizon and in ``mean``."""
+    n_f = len(base["segmentation"])
+    for scores in perception.values():
+        scores[key] = [_m_perception({task: scores[task][j] for task in TASKS},
+                                     {task: base[task][j] for task in TASKS}) for j in range(n_f)]
+        mean = scores.setdefault("mean", {task: _nanmean(scores[task]) for task in TASKS})
+        mean[key] = _m_perception({task: mean[task] for task in TASKS}, {task: _nanmean(base[task]) for task in TASKS})
+
+
 def _nanmean(values: list[float]) -> float:
     finite = [v for v in values if not math.isnan(v)]
     return sum(finite) / len(finite) if finite else float("nan")
@@ -271,7 +266,7 @@ def _check_batch(batch: TensorDictBase, config) -> None:
         )
 
 
-_LABELS = {"repeat_frame": "Repeat frame", "sample": "Ours (sample)", "mean_latent": "Ours (mean latent)"}
+_LABELS = {**BASELINE_LABELS, "sample": "Ours (sample)", "mean_latent": "Ours (mean latent)"}
 
 
 def _method_label(name: str) -> str:
@@ -282,6 +277,11 @@ def _method_label(name: str) -> str:
 
 def _fmt(value: float | None, spec: str = ".3f") -> str:
     return "–" if value is None or (isinstance(value, float) and math.isnan(value)) else format(value, spec)
+
+
+def _pct(value: float | None) -> str:
+    text = _fmt(value, ".1f")
+    return text if text == "–" else f"{text}%"
 
 
 def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
@@ -299,13 +299,15 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
         "",
         "## Table 1: future prediction (mean over the future frames)",
         "",
-        "| Method | M_perception (↑) | Depth SILog (↓) | Flow EPE px (↓) | Seg. mIoU (↑) |",
-        "|---|---:|---:|---:|---:|",
+        "| Method | M_perception (↑) | M_perception vs constant motion (↑) | Depth SILog (↓) | Flow EPE px (↓) "
+        "| Seg. mIoU (↑) |",
+        "|---|---:|---:|---:|---:|---:|",
     ]
     perception = report["perception"]
     for name in report["methods"]:
         m = perception[name]["mean"]
-        lines.append(f"| {_method_label(name)} | {_fmt(m['m_perception'], '.1f')}% | {_fmt(m['depth'])} | "
+        lines.append(f"| {_method_label(name)} | {_pct(m['m_perception'])} | "
+                     f"{_pct(m.get('m_perception_vs_constant_motion'))} | {_fmt(m['depth'])} | "
                      f"{_fmt(m['flow'])} | {_fmt(m['segmentation'])} |")
     div = report["diversity"]
     lines += ["", f"## Table 2: diversity distance metric (↓), {report['num_samples']} samples", "",
@@ -324,13 +326,15 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
         lines.append(f"| {step} | {_fmt(steer)} | {_fmt(speed)} |")
     if per_horizon:
         lines += ["", "## Table 1 per horizon", "",
-                  "| Horizon | Method | M_perception (↑) | Depth SILog (↓) | Flow EPE px (↓) | Seg. mIoU (↑) |",
-                  "|---|---|---:|---:|---:|---:|"]
+                  "| Horizon | Method | M_perception (↑) | M_perception vs constant motion (↑) | Depth SILog (↓) "
+                  "| Flow EPE px (↓) | Seg. mIoU (↑) |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
         for j, h in enumerate(report["horizons"]):
             for name in report["methods"]:
                 p = perception[name]
-                lines.append(f"| {h} ({h / rate:.1f} s) | {_method_label(name)} | "
-                             f"{_fmt(p['m_perception'][j], '.1f')}% | {_fmt(p['depth'][j])} | "
+                vs_motion = p.get("m_perception_vs_constant_motion")
+                lines.append(f"| {h} ({h / rate:.1f} s) | {_method_label(name)} | {_pct(p['m_perception'][j])} | "
+                             f"{_pct(vs_motion[j] if vs_motion else None)} | {_fmt(p['depth'][j])} | "
                              f"{_fmt(p['flow'][j])} | {_fmt(p['segmentation'][j])} |")
     return "\n".join(lines) + "\n"
 
