@@ -52,17 +52,63 @@ def test_report_has_every_table_per_horizon():
     report = evaluate(build_model(CFG), _batches(), num_samples=3)
     n_f = CFG.data.future_frames
     assert report["sequences"] == 4 and report["horizons"] == list(range(1, n_f + 1))
-    assert report["methods"] == ["repeat_frame", "sample", "mean_latent", "best_of_3"]
+    assert report["methods"] == ["repeat_frame", "constant_motion", "warp_true_flow", "sample", "mean_latent",
+                                 "best_of_3"]
     for scores in report["perception"].values():
-        for task in ("segmentation", "depth", "flow", "m_perception"):
+        for task in ("segmentation", "depth", "flow", "m_perception", "m_perception_vs_constant_motion"):
             assert len(scores[task]) == n_f
+        assert set(scores["mean"]) == {"segmentation", "depth", "flow", "m_perception", "m_perception_vs_constant_motion"}
     assert report["perception"]["repeat_frame"]["m_perception"] == [0.0] * n_f
+    assert report["perception"]["constant_motion"]["m_perception_vs_constant_motion"] == [0.0] * n_f
     assert all(len(report["diversity"][t]) == n_f for t in ("segmentation", "depth", "flow"))
     assert len(report["control"]["speed"]) == CFG.data.control_horizon
     assert report["present_entropy"]["mean"] > 0
     # Best of N picks, per sequence, the sample closest over the future: never worse than sample 1.
     best, first = report["perception"]["best_of_3"]["mean"], report["perception"]["sample"]["mean"]
     assert best["depth"] <= first["depth"] + 1e-6 and best["flow"] <= first["flow"] + 1e-6
+
+
+def _translating(batch, step=(1.0, 0.0)):
+    """Every frame the present frame's labels shifted by ``step`` px per frame; flow labels = ``step``."""
+    seg = batch[keys.SEGMENTATION][:, CFG.data.present_index].clone()
+    t = CFG.data.present_index
+    frames = [torch.roll(seg, shifts=(int(step[1]) * (i - t), int(step[0]) * (i - t)), dims=(-2, -1))
+              for i in range(batch[keys.SEGMENTATION].shape[1])]
+    batch[keys.SEGMENTATION] = torch.stack(frames, 1)
+    batch[keys.FLOW] = torch.tensor(step).view(1, 1, 2, 1, 1).expand_as(batch[keys.FLOW]).clone()
+    batch[keys.FLOW_VALID] = torch.ones_like(batch[keys.FLOW_VALID])
+    return batch
+
+
+def test_constant_motion_equals_repeat_frame_on_a_still_scene():
+    batch = random_batch(CFG, 2)
+    for key in (keys.SEGMENTATION, keys.DEPTH, keys.DEPTH_VALID):
+        batch[key] = batch[key][:, :1].expand_as(batch[key]).clone()
+    batch[keys.FLOW] = torch.zeros_like(batch[keys.FLOW])
+    perception = evaluate(build_model(CFG), [batch], num_samples=2)["perception"]
+    for task in ("segmentation", "depth", "flow"):
+        assert perception["constant_motion"][task] == perception["repeat_frame"][task], task
+
+
+def test_constant_motion_beats_repeat_frame_on_a_translating_scene():
+    batch = _translating(random_batch(CFG, 2))
+    future = slice(CFG.data.present_index + 1, None)
+    batch[keys.FLOW][:, future] += 0.05 * torch.randn_like(batch[keys.FLOW][:, future])  # so no EPE is exactly 0
+    report = evaluate(build_model(CFG), [batch], num_samples=2)
+    motion, repeat = report["perception"]["constant_motion"], report["perception"]["repeat_frame"]
+    oracle = report["perception"]["warp_true_flow"]
+    assert all(m > r + 0.2 for m, r in zip(motion["segmentation"], repeat["segmentation"]))
+    assert all(o > r + 0.2 for o, r in zip(oracle["segmentation"], repeat["segmentation"]))
+    # against constant motion, Repeat frame loses: its M_perception vs constant motion is negative
+    assert repeat["mean"]["m_perception_vs_constant_motion"] < 0 < motion["mean"]["m_perception"]
+
+
+def test_a_single_past_frame_has_no_constant_motion_row():
+    cfg = CFG.replace(data={"past_frames": 1})
+    report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)
+    assert "constant_motion" not in report["methods"] and "warp_true_flow" in report["methods"]
+    assert "m_perception_vs_constant_motion" not in report["perception"]["sample"]["mean"]
+    assert "| – |" in format_markdown(report)
 
 
 @pytest.mark.parametrize("change", [{"distribution": {"probabilistic": False}}, {"dynamics": {"model": "static"}}])
@@ -79,7 +125,8 @@ def test_markdown_and_json_are_written(tmp_path):
     report = evaluate(build_model(CFG), _batches(1), num_samples=2)
     md, js = write_report(report, tmp_path / "eval")
     text = md.read_text()
-    for heading in ("Table 1", "Table 2", "Table 4", "Repeat frame", "Ours (mean latent)", "Ours (best of 2)"):
+    for heading in ("Table 1", "Table 2", "Table 4", "Repeat frame", "Ours (mean latent)", "Ours (best of 2)",
+                    "Constant motion", "oracle, uses future labels", "M_perception vs constant motion"):
         assert heading in text
     assert json.loads(js.read_text())["num_samples"] == 2
     assert "per horizon" not in format_markdown(report, per_horizon=False)
