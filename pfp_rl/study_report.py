@@ -75,24 +75,26 @@ def _how(results: dict[str, Any], *, partial: bool) -> list[str]:
 
 
 def _table1_md(tables: dict) -> str:
-    header = ["", "Temporal model", "M_perc. ↑", "paper", "Depth SILog ↓", "paper", "Flow EPE ↓", "paper",
-              "Seg. IoU ↑", "paper"]
+    header = ["", "Temporal model", "M_perc. ↑", "paper", "M_perc. vs const. motion ↑", "Depth SILog ↓", "paper",
+              "Flow EPE ↓", "paper", "Seg. IoU ↑", "paper"]
     rows = []
     for r in tables["table1"]:
         p = r["paper"] or {}
-        rows.append([_group(r), r["label"], format_percent(r["m_perception"]), format_percent(p.get("m_perception")), format_number(r["depth"]),
-                     format_number(p.get("depth")), format_number(r["flow"]), format_number(p.get("flow")), format_number(r["segmentation"]),
-                     format_number(p.get("segmentation"))])
-    return _md(header, rows, "ll" + "r" * 8)
+        rows.append([_group(r), r["label"], format_percent(r["m_perception"]), format_percent(p.get("m_perception")),
+                     format_percent(r.get("m_perception_vs_constant_motion")), format_number(r["depth"]),
+                     format_number(p.get("depth")), format_number(r["flow"]), format_number(p.get("flow")),
+                     format_number(r["segmentation"]), format_number(p.get("segmentation"))])
+    return _md(header, rows, "ll" + "r" * 9)
 
 
 def _per_step_md(tables: dict, metric: str) -> str:
     finished = [r for r in tables["table1"] if r["per_step"]]
     if not finished:
         return "(no finished variant)"
-    n_f = len(finished[0]["per_step"][metric])
-    fmt = format_percent if metric == "m_perception" else format_number
-    rows = [[_group(r), r["label"], *(fmt(v) for v in r["per_step"][metric])] for r in finished]
+    n_f = len(finished[0]["per_step"]["segmentation"])
+    fmt = format_percent if metric.startswith("m_perception") else format_number
+    # a study evaluated before a metric existed has None there: a row of dashes
+    rows = [[_group(r), r["label"], *(fmt(v) for v in (r["per_step"].get(metric) or [None] * n_f))] for r in finished]
     return _md(["", "Temporal model", *(f"i={i}" for i in range(1, n_f + 1))], rows, "ll" + "r" * n_f)
 
 
@@ -118,9 +120,15 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
     out += ["## Table 1: future prediction", "",
             f"Mean over the {n_f or 'N_f'} predicted future frames (i = 1..N_f). Segmentation: mean IoU pooled over "
             "the test set per step; depth: SILog per image; flow: EPE in pixels per image. M_perception: mean % "
-            "improvement over Repeat frame. Probabilistic rows use one latent sample from the present distribution "
+            "improvement over Repeat frame (the paper's baseline, our headline). Constant motion warps the present "
+            "frame's labels along the last observed flow (t-1 -> t) at every step, with no learning "
+            "(`pfp_rl.baselines`, docs/BASELINES.md); the ego-centred scene scrolls, so it is a far stronger "
+            "baseline, and every row's M_perception against it is shown too. The true-flow warp uses the future "
+            "flow labels: an oracle bounding any model that warps the present, not a competitor. Probabilistic rows use one latent sample from the present distribution "
             "(the paper's inference); mean-latent and best-of-N are below.", "", _table1_md(tables), ""]
-    for metric, title in (("m_perception", "M_perception"), ("segmentation", "Segmentation IoU ↑"),
+    for metric, title in (("m_perception", "M_perception"),
+                          ("m_perception_vs_constant_motion", "M_perception vs constant motion"),
+                          ("segmentation", "Segmentation IoU ↑"),
                           ("depth", "Depth SILog ↓"), ("flow", "Flow EPE ↓")):
         out += [f"<details><summary>Table 1 per future step: {title}</summary>", "", _per_step_md(tables, metric),
                 "", "</details>", ""]

@@ -13,6 +13,7 @@ from typing import Any
 
 import torch
 
+from pfp_rl.baselines import BASELINE_LABELS
 from pfp_rl.study import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study_variants import (
     ABLATION_LABELS,
@@ -49,10 +50,15 @@ def _perception(record: dict | None, method: str = "sample") -> dict | None:
     return perception.get(method) or perception.get("sample")
 
 
-def _repeat_frame(variants: dict[str, dict]) -> dict | None:
-    """The Repeat-frame baseline: the same for every variant (same test windows)."""
+BASELINE_ROWS = ("repeat_frame", "constant_motion", "warp_true_flow")
+"""The baselines of :mod:`pfp_rl.baselines` shown above the models (the last one an oracle)."""
+
+
+def _baseline(variants: dict[str, dict], name: str = "repeat_frame") -> dict | None:
+    """A baseline's scores: the same for every variant (same test windows); None if no variant has it
+    (a study evaluated before the baseline existed)."""
     for record in variants.values():
-        return record["eval"]["perception"]["repeat_frame"]
+        return record["eval"]["perception"].get(name)
     return None
 
 
@@ -64,8 +70,8 @@ def _table1_names() -> list[tuple[str, str]]:
 
 
 def _label(name: str) -> str:
-    if name == "repeat_frame":
-        return "Repeat frame"
+    if name in BASELINE_LABELS:
+        return BASELINE_LABELS[name]
     return next((v.label for v in study_variants() if v.name == name), name)
 
 
@@ -73,9 +79,11 @@ def _perception_row(name: str, group: str, scores: dict | None, paper: tuple | N
     mean = scores["mean"] if scores else {}
     return {
         "variant": name, "group": group, "label": _label(name), "finished": scores is not None,
-        "m_perception": mean.get("m_perception"), "depth": mean.get("depth"), "flow": mean.get("flow"),
-        "segmentation": mean.get("segmentation"),
-        "per_step": {k: scores[k] for k in ("m_perception", *TASKS)} if scores else None,
+        "m_perception": mean.get("m_perception"),
+        "m_perception_vs_constant_motion": mean.get("m_perception_vs_constant_motion"),
+        "depth": mean.get("depth"), "flow": mean.get("flow"), "segmentation": mean.get("segmentation"),
+        "per_step": {k: scores.get(k) for k in ("m_perception", "m_perception_vs_constant_motion", *TASKS)}
+        if scores else None,
         "paper": dict(zip(("m_perception", "depth", "flow", "segmentation"), paper)) if paper else None,
     }
 
@@ -118,8 +126,7 @@ def _entropy_row(name: str, record: dict) -> dict[str, Any] | None:
 def build_tables(results: dict[str, Any]) -> dict[str, Any]:
     """Every table of the report as a list of row dicts (None where a variant has not finished)."""
     variants = results["variants"]
-    base = _repeat_frame(variants)
-    table1 = [_perception_row("repeat_frame", "", base, PAPER_TABLE1["repeat_frame"])]
+    table1 = [_perception_row(n, "", _baseline(variants, n), PAPER_TABLE1.get(n)) for n in BASELINE_ROWS]
     table1 += [_perception_row(n, g, _perception(variants.get(n)), PAPER_TABLE1.get(n)) for g, n in _table1_names()]
 
     sampling = []
@@ -157,18 +164,18 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
 
     ablations = []
     n_f = None
-    for name in ("repeat_frame", "ablation-i", "ablation-ii", "ablation-iii", "ablation-iv", "temporal_block-prob"):
-        scores = base if name == "repeat_frame" else _perception(variants.get(name))
+    for name in (*BASELINE_ROWS[:2], "ablation-i", "ablation-ii", "ablation-iii", "ablation-iv", "temporal_block-prob"):
+        scores = _baseline(variants, name) if name in BASELINE_ROWS else _perception(variants.get(name))
         if scores:
             n_f = len(scores["segmentation"])
         steps = (max(1, (n_f or 10) // 2), n_f or 10)
-        label = "Repeat frame" if name == "repeat_frame" else ABLATION_LABELS[name.removeprefix("ablation-")
-                                                                               if name.startswith("ablation") else "v"]
+        label = _label(name) if name in BASELINE_ROWS else ABLATION_LABELS[name.removeprefix("ablation-")
+                                                                           if name.startswith("ablation") else "v"]
         ablations.append({"variant": name, "label": label, "steps": steps,
                           "iou_mid": scores["segmentation"][steps[0] - 1] if scores else None,
                           "iou_end": scores["segmentation"][steps[1] - 1] if scores else None,
                           "m_perception": scores["mean"]["m_perception"] if scores else None,
-                          "paper": dict(zip(("iou_5", "iou_10"), PAPER_ABLATIONS[name]))})
+                          "paper": dict(zip(("iou_5", "iou_10"), PAPER_ABLATIONS.get(name, (None, None))))})
 
     entropy = [row for name, record in variants.items() if (row := _entropy_row(name, record))]
 
@@ -289,8 +296,9 @@ def _claims(table1, table2, table4, ablations, entropy) -> list[dict[str, Any]]:
     else:
         claim("Probabilistic models control better than their deterministic counterparts (steering + speed)",
               None, DASH)
-    ab = [r for r in ablations[1:] if r["iou_end"] is not None]
-    if len(ab) == len(ablations) - 1:
+    models = [r for r in ablations if r["variant"] not in BASELINE_ROWS]
+    ab = [r for r in models if r["iou_end"] is not None]
+    if len(ab) == len(models):
         best = max(ab, key=lambda r: r["iou_end"])
         claim("Ablation (v), the full Temporal Block, has the best IoU at the last step", best["variant"] ==
               "temporal_block-prob", f"best: {best['label']} {best['iou_end']:.3f}")

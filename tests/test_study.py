@@ -53,6 +53,39 @@ def test_an_empty_study_renders_every_table_as_partial():
     assert all(claim["holds"] is None for claim in tables["claims"])
 
 
+def _results(report: dict) -> dict:
+    record = {"eval": report, "config": {"distribution": {"probabilistic": True}}, "train": {},
+              "seconds": {"train": 1.0, "eval": 1.0}}
+    return {"study": {}, "variants": {"temporal_block-prob": record}, "drive": {}}
+
+
+def test_constant_motion_stands_beside_repeat_frame_and_older_studies_render_dashes():
+    from pfp_rl.evaluate import evaluate
+    from pfp_rl.model import build_model
+    from pfp_rl.synthetic import random_batch
+
+    cfg = PFPConfig.preset("debug")
+    report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)
+    tables = build_tables(_results(report))
+    table1 = {r["variant"]: r for r in tables["table1"]}
+    assert [r["variant"] for r in tables["table1"][:3]] == ["repeat_frame", "constant_motion", "warp_true_flow"]
+    assert table1["constant_motion"]["segmentation"] == report["perception"]["constant_motion"]["mean"]["segmentation"]
+    assert table1["temporal_block-prob"]["m_perception_vs_constant_motion"] == (
+        report["perception"]["sample"]["mean"]["m_perception_vs_constant_motion"])
+    assert [r["variant"] for r in tables["ablations"][:2]] == ["repeat_frame", "constant_motion"]
+    text = render_report(_results(report), partial=True)
+    assert "M_perc. vs const. motion" in text and "oracle, uses future labels" in text
+
+    # A study evaluated before the baseline existed: its rows and column are dashes, not errors.
+    for name in ("constant_motion", "warp_true_flow"):
+        del report["perception"][name]
+    for scores in report["perception"].values():
+        del scores["m_perception_vs_constant_motion"], scores["mean"]["m_perception_vs_constant_motion"]
+    text = render_report(_results(report), partial=True)
+    row = next(line for line in text.splitlines() if line.startswith("|  | Constant motion"))
+    assert set(row.strip("| ").split(" | ")[1:]) == {"–"}
+
+
 @pytest.mark.slow
 def test_quick_study_writes_every_table_and_resumes(tmp_path: Path):
     out = tmp_path / "study"
