@@ -223,7 +223,8 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                 f"{figures[0]['variant']}: the intersection test windows where its {figures[0]['num_samples']} samples "
                 "from the "
                 "present distribution differ most (sample diversity = fraction of future pixels whose class differs "
-                "between two samples). Rows: input, ground truth, then each sample's segmentation, depth and flow.", ""]
+                "between two samples). Rows: input, ground truth, the constant-motion baseline's segmentation, then each "
+                "sample's segmentation, depth and flow.", ""]
         out += [f"![sampled futures, sample diversity {f['sample_diversity']:.3f}]({_relative(f['path'], report_dir)})"
                 for f in figures] + [""]
     if meta.get("shipped"):

@@ -2,8 +2,9 @@
 
 For each sequence, :func:`visualize` writes ``sequence_<i>.png``: columns are frames (T past, then
 N_f future); rows are the input images, the ground truth (segmentation in a fixed palette, depth,
-flow as a colour wheel), then K futures sampled from the present distribution (segmentation, depth,
-flow each), with the present distribution's differential entropy in the title. ``sequence_<i>.gif``
+flow as a colour wheel), the constant-motion baseline's future segmentation (the present labels warped
+along the last observed flow, no learning: :func:`pfp_rl.baselines.constant_motion`; optional), then K
+futures sampled from the present distribution (segmentation, depth, flow each), with the present distribution's differential entropy in the title. ``sequence_<i>.gif``
 animates the same over time. Colours: depth is log-scaled (near = bright), flow hue is direction
 and saturation is magnitude (white = still), invalid pixels are black.
 """
@@ -17,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from pfp_rl import keys
+from pfp_rl.baselines import constant_motion
 from pfp_rl.metrics import differential_entropy
 from pfp_rl.model import PFPModel
 
@@ -78,10 +80,15 @@ def colour_flow(flow: torch.Tensor, valid: torch.Tensor | None = None, *, max_fl
     return rgb
 
 
-def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: int = 3) -> dict:
+def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: int = 3,
+                    baseline: bool = True) -> dict:
     """Coloured panels of one sequence (batch ``[]``, entries ``[S, ...]``) and K sampled futures.
 
-    Returns ``{"rows": [(name, [panel or None per frame])], "entropy": float | None, "times": [s]}``.
+    With ``baseline`` (and at least 2 past frames), one row more after the truth: the constant-motion
+    baseline's future segmentation.
+
+    Returns ``{"rows": [(name, [panel or None per frame])], "header_rows": rows before the samples,
+    "entropy": float | None, "times": [s]}``.
     """
     config = model.config
     data = config.data
@@ -101,9 +108,14 @@ def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: i
                               for i in frames]),
             ("truth: flow", [colour_flow(seq.get(keys.FLOW)[i], seq.get(keys.FLOW_VALID)[i], max_flow=max_flow)
                              for i in frames])]
+    blank: list[np.ndarray | None] = [None] * (t + 1)
+    if baseline and t >= 1:
+        warped = constant_motion(seq.unsqueeze(0), present_index=t, future_frames=n_f)["segmentation"][0]
+        rows.append(("constant motion (baseline, no learning): segmentation",
+                     blank + [colour_segmentation(warped[i], k) for i in range(n_f)]))
+    header_rows = len(rows)
     seg = out.get(keys.PRED_SEGMENTATION).argmax(-3).cpu()  # [K, 1, N_f, H, W]
     depth, flow = out.get(keys.PRED_DEPTH).cpu(), out.get(keys.PRED_FLOW).cpu()
-    blank: list[np.ndarray | None] = [None] * (t + 1)
     for j in range(num_samples):
         rows.append((f"sample {j + 1}: segmentation", blank + [colour_segmentation(seg[j, 0, i], k) for i in range(n_f)]))
         rows.append((f"sample {j + 1}: depth", blank + [colour_depth(depth[j, 0, i], max_depth=max_depth)
@@ -113,7 +125,7 @@ def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: i
     entropy = None
     if keys.PRESENT_SCALE in out.keys(include_nested=True):
         entropy = float(differential_entropy(out.get(keys.PRESENT_SCALE)[0, 0]))
-    return {"rows": rows, "entropy": entropy, "times": [(i - t) / 5.0 for i in frames]}
+    return {"rows": rows, "header_rows": header_rows, "entropy": entropy, "times": [(i - t) / 5.0 for i in frames]}
 
 
 def _grid(rows: list[tuple[str, list]], h: int, w: int, pad: int = 2) -> np.ndarray:
@@ -152,11 +164,11 @@ def _save_png(panels: dict, path: Path, title: str, h: int, w: int, pad: int = 2
 
 
 def _save_gif(panels: dict, path: Path, h: int, w: int, *, upscale: int = 2) -> None:
-    """One frame per time step: truth on top, one sampled future per row below."""
+    """One frame per time step: truth (and the baseline) on top, one sampled future per row below."""
     import imageio.v2 as imageio
 
-    rows = panels["rows"]
-    groups = [rows[0:4]] + [rows[4 + 3 * j : 7 + 3 * j] for j in range((len(rows) - 4) // 3)]
+    rows, top = panels["rows"], panels["header_rows"]
+    groups = [rows[0:top]] + [rows[top + 3 * j : top + 3 + 3 * j] for j in range((len(rows) - top) // 3)]
     frames = []
     for c in range(len(panels["times"])):
         layout = [[panel[c] for _, panel in group] for group in groups]
@@ -175,6 +187,7 @@ def visualize(
     sequences: int = 3,
     num_samples: int = 3,
     gif: bool = True,
+    baseline: bool = True,
 ) -> list[Path]:
     """Write a PNG (and a GIF) per sequence to ``out_dir``; returns the PNG paths.
 
@@ -182,6 +195,7 @@ def visualize(
         model: any :class:`PFPModel` (a deterministic one gives identical samples).
         batches: ``[B]`` batches of sequences ``[B, S, ...]``; the first ``sequences`` rows are drawn.
         num_samples: K futures sampled from the present distribution.
+        baseline: draw the constant-motion baseline's future segmentation as one more row.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -191,7 +205,7 @@ def visualize(
         for row in range(batch.shape[0]):
             if len(written) >= sequences:
                 return written
-            panels = sequence_panels(model, batch[row], num_samples=num_samples)
+            panels = sequence_panels(model, batch[row], num_samples=num_samples, baseline=baseline)
             i = len(written)
             entropy = "" if panels["entropy"] is None else f", present entropy {panels['entropy']:.2f} nats"
             title = f"sequence {i}: {num_samples} sampled futures{entropy}"

@@ -8,7 +8,8 @@ import torch
 from pfp_rl.config import PFPConfig
 from pfp_rl.model import build_model
 from pfp_rl.synthetic import random_batch
-from pfp_rl.visualize import PALETTE, colour_depth, colour_flow, colour_segmentation, visualize
+from pfp_rl.baselines import constant_motion
+from pfp_rl.visualize import PALETTE, colour_depth, colour_flow, colour_segmentation, sequence_panels, visualize
 
 
 def test_segmentation_uses_the_fixed_palette():
@@ -41,3 +42,18 @@ def test_visualize_writes_png_and_gif(tmp_path):
     assert image.ndim == 3 and image.shape[0] > 200 and image.shape[1] > 300
     gif = imageio.mimread(tmp_path / "sequence_0.gif")
     assert len(gif) == cfg.data.sequence_length
+
+
+def test_the_constant_motion_baseline_is_one_more_row():
+    cfg = PFPConfig.preset("debug")
+    sequence = random_batch(cfg, 1)[0]
+    model = build_model(cfg)
+    with_row = sequence_panels(model, sequence, num_samples=2)
+    without = sequence_panels(model, sequence, num_samples=2, baseline=False)
+    assert len(with_row["rows"]) == len(without["rows"]) + 1 and with_row["header_rows"] == 5
+    name, panels = with_row["rows"][4]
+    assert name.startswith("constant motion (baseline")
+    t, n_f = cfg.data.present_index, cfg.data.future_frames
+    warped = constant_motion(sequence.unsqueeze(0), present_index=t, future_frames=n_f)["segmentation"][0]
+    assert panels[: t + 1] == [None] * (t + 1)
+    assert np.array_equal(panels[-1], colour_segmentation(warped[-1], cfg.data.num_classes))

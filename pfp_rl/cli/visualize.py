@@ -23,6 +23,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--samples", type=int, default=3, help="futures sampled per sequence (default 3)")
     p.add_argument("--seed", type=int, default=7, help="which windows are drawn")
     p.add_argument("--no-gif", action="store_true", help="PNG only")
+    p.add_argument("--no-baseline", action="store_true",
+                   help="leave out the row of the constant-motion baseline's future segmentation")
     p.add_argument("--device", default=None)
     p.set_defaults(func=run)
 
@@ -39,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     data = data_or_fresh(args.data, args.checkpoint, out)
     model = load_model(args.checkpoint, device=args.device or default_device())
     batches = fixed_batches(data, model.config, sequences=args.sequences, batch_size=args.sequences, seed=args.seed)
-    paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples, gif=not args.no_gif)
+    paths = visualize(model, batches, out, sequences=args.sequences, num_samples=args.samples, gif=not args.no_gif,
+                      baseline=not args.no_baseline)
     for path in paths:
         print(path)
     return 0
