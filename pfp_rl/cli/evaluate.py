@@ -1,4 +1,5 @@
-"""``pfp-rl eval``: the paper's Tables 1, 2 and 4 for a checkpoint, with the Repeat-frame and constant-motion baselines.
+"""``pfp-rl eval``: the paper's Tables 1, 2 and 4 for a checkpoint, beside the Repeat-frame and
+constant-motion baselines.
 
 Example: ``pfp-rl eval --checkpoint runs/cpu/checkpoints/latest.pt --data data/test --out runs/cpu/eval``
 writes ``eval.md`` and ``eval.json`` (per future horizon; sample, mean-latent and best-of-N variants).
