@@ -222,6 +222,16 @@ class DecoderConfig:
     also moves that prediction along the predicted flow."""
     pinned_class: int = -1
     """With ``present_path="warp"``: a class that never moves in the view (the ego, 4), or -1 for none."""
+    present_stage: int = -1
+    """With a present path: the semantic features its heads read, -1 the branch's output (the model's
+    feature resolution), k the output of perception stride-2 stage k (finer: 1/2**(k+1))."""
+    present_flow: bool = False
+    """With ``present_path="warp"``: the flow observed between the last two frames (a small flow network,
+    ``pfp_rl.models.flow_estimator``, pre-trained on frame pairs with the perception, then frozen) is every
+    future frame's flow before the decoder's correction: training starts at constant motion, not at rest."""
+    rigid_flow: bool = False
+    """With ``present_path="warp"``: add the ego's rigid motion (3 numbers per frame,
+    ``pfp_rl.models.rigid_flow``) to the dense flow decoder's output."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
@@ -230,6 +240,9 @@ class DecoderConfig:
                f"Unknown decoder.present_path {self.present_path!r}; expected one of {PRESENT_PATHS}.")
         _check(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
                f"decoder.pinned_class must be a class index or -1 (none), got {self.pinned_class!r}.")
+        for flag in ("rigid_flow", "present_flow"):
+            _check(not getattr(self, flag) or self.present_path == "warp",
+                   f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
 
 
 @dataclass(frozen=True)
@@ -249,6 +262,9 @@ class ControlConfig:
     loss: the expert data's speed std (1 = the paper's raw units)."""
     steering_scale: float = 1.0
     """rad per unit of the steering and steering-rate outputs and of their loss errors: the data's std."""
+    detach_dynamics: bool = False
+    """Keep the control loss's gradient out of the shared perception and dynamics (the head still learns
+    on z_t); False trains them jointly, as the paper does."""
 
     def __post_init__(self) -> None:
         for name in ("speed_scale", "steering_scale"):
@@ -325,6 +341,13 @@ class PFPConfig:
     name: str = "custom"
 
     def __post_init__(self) -> None:
+        _check(not self.decoder.present_flow or self.data.past_frames >= 2,
+               f"decoder.present_flow=True reads frames (t-1, t): it needs data.past_frames >= 2, got "
+               f"{self.data.past_frames}.")
+        stages = len(self.perception.stage_channels)
+        _check(-1 <= self.decoder.present_stage < stages,
+               f"decoder.present_stage must be -1 (the semantic output) or a perception stage in [0, {stages - 1}], "
+               f"got {self.decoder.present_stage}.")
         h, w = self.data.image_size
         down = self.perception.downsample
         _check(

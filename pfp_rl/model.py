@@ -37,9 +37,11 @@ from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
 from pfp_rl.models.dynamics import Dynamics
+from pfp_rl.models.flow_estimator import FlowEstimator
 from pfp_rl.models.future import FuturePredictor
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
+from pfp_rl.models.rigid_flow import RigidFlowHead
 
 LatentSource = Literal["future", "present", "none"]
 LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
@@ -77,20 +79,25 @@ class FutureRollout(nn.Module):
 class PresentControl(nn.Module):
     """The control head on z_t with the present frame's command.
 
+    With ``detach_dynamics`` the head reads z_t without a gradient path back into the dynamics and
+    perception (``config.control.detach_dynamics``).
+
     Shapes:
         dynamics [*, S, C_d, h, w], command [*, S] or [*] -> 4 tensors [*, 1]
     """
 
-    def __init__(self, head: ControlHead, *, present_index: int) -> None:
+    def __init__(self, head: ControlHead, *, present_index: int, detach_dynamics: bool = False) -> None:
         super().__init__()
         self.head = head
         self.present_index = present_index
+        self.detach_dynamics = detach_dynamics
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
         lead = dynamics.shape[:-4]
         if command.shape == (*lead, dynamics.shape[-4]):
             command = command[..., self.present_index]
-        out = self.head(dynamics[..., self.present_index, :, :, :], command)
+        z = dynamics[..., self.present_index, :, :, :]
+        out = self.head(z.detach() if self.detach_dynamics else z, command)
         return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
 
 
@@ -178,10 +185,13 @@ class PFPModel(TensorDictSequential):
         return self.config.distribution.probabilistic
 
     def freeze_perception(self) -> None:
-        """Freeze the pre-trained perception: the semantic branch and, with a present path, its heads."""
+        """Freeze the pre-trained perception: the semantic branch and, with a present path, its heads (and
+        with ``decoder.present_flow`` the flow estimator)."""
         self._parts["perception"].freeze_semantic()
         if "present_heads" in self._parts:
             self._parts["present_heads"].freeze()
+        if "present_flow" in self._parts:  # pre-trained on frame pairs with the perception
+            self._parts["present_flow"].freeze()
 
     def with_latent_source(self, source: LatentSource) -> PFPModel:
         """A view of this model, sharing every weight, that draws the latent from ``source``.
@@ -300,10 +310,11 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
     dec = config.decoder
     if dec.present_path != "none":
         decoders = PresentAnchoredDecoders(
-            parts["decoders"], parts["present_heads"], semantic_channels=parts["perception"].semantic_channels,
-            present_index=data.present_index, warp=dec.present_path == "warp",
-            pinned_class=None if dec.pinned_class < 0 else dec.pinned_class)
-        decoder_keys = [FUTURE_FEATURES, keys.FEATURES]
+            parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
+            warp=dec.present_path == "warp", present_stage=dec.present_stage,
+            pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
+            present_flow=parts.get("present_flow"))
+        decoder_keys = [FUTURE_FEATURES, keys.PIXELS]
     stages += [
         TensorDictModule(
             FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
@@ -313,7 +324,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
         TensorDictModule(decoders, in_keys=decoder_keys,
                          out_keys=[keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW]),
         TensorDictModule(
-            PresentControl(parts["control"], present_index=data.present_index),
+            PresentControl(parts["control"], present_index=data.present_index,
+                           detach_dynamics=config.control.detach_dynamics),
             in_keys=[keys.DYNAMICS, keys.COMMAND],
             out_keys=[keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,
                       keys.CONTROL_STEERING_RATE],
@@ -352,9 +364,14 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
     parts["decoders"] = FutureDecoders(c_d, num_classes=data.num_classes, channels=tuple(dec.channels),
                                        output_size=tuple(data.image_size))
     if dec.present_path != "none":
-        parts["present_heads"] = SingleFrameHeads(perception.semantic_channels, num_classes=data.num_classes,
+        parts["present_heads"] = SingleFrameHeads(perception.features_channels(dec.present_stage),
+                                                  num_classes=data.num_classes,
                                                   channels=tuple(dec.channels), output_size=tuple(data.image_size))
         PresentAnchoredDecoders.zero_corrections(parts["decoders"], warp=dec.present_path == "warp")
+        if dec.rigid_flow:
+            parts["rigid_flow"] = RigidFlowHead(c_d, output_size=tuple(data.image_size))
+        if dec.present_flow:
+            parts["present_flow"] = FlowEstimator()
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
                                    trunk=ctl.trunk, branch=ctl.branch, speed_offset=ctl.speed_offset,

@@ -18,6 +18,7 @@ Everything lands under one study folder::
 
     OUT/study.json                        settings, data sizes, machine, one entry per invocation
     OUT/data/{train,test}/<scenario>/     expert datasets (pfp_rl.data)
+    OUT/perception/perception.pt          the perception pre-trained once for every variant
     OUT/runs/<variant>/                   a pfp_rl.train run folder, plus done.json when evaluated
     OUT/drive/<policy>.json               closed-loop results
     OUT/figures/                          sampled futures
@@ -250,10 +251,40 @@ def entropy_records(model, batches: dict[str, list]) -> list[dict[str, Any]]:
     return records
 
 
+def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) -> Path | None:
+    """Pre-train the perception once, for every variant: ``OUT/perception/perception.pt`` (None without
+    pre-training).
+
+    The paper's perception encoders are pre-trained once and frozen for every model it compares, and
+    every variant of the study has the same perception and decoders, so one pre-training serves all;
+    each variant then starts from it (:func:`pfp_rl.checkpoint.load_perception`). Resumable: an
+    existing file is reused.
+    """
+    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, save_checkpoint
+    from pfp_rl.model import build_model
+    from pfp_rl.pretrain import pretrain_perception
+    from pfp_rl.sources import MixedSequenceSource, open_datasets
+
+    config = settings.base_config()
+    path = out / "perception" / PERCEPTION_CHECKPOINT
+    if config.train.pretrain_steps == 0 or path.exists():
+        return path if path.exists() else None
+    torch.manual_seed(config.train.seed)
+    model = build_model(config)
+    datasets = open_datasets([data_root / "train" / s for s in STUDY_SCENARIOS], config)
+    source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length,
+                                 batch_size=config.train.batch_size, present_index=config.data.present_index)
+    losses = pretrain_perception(model, source, steps=config.train.pretrain_steps, lr=config.train.lr,
+                                 grad_clip=config.train.grad_clip)
+    save_checkpoint(path, model=model, step=0, config=config,
+                    extra={"perception_frozen": True, "pretrain_steps": config.train.pretrain_steps, **losses})
+    return path
+
+
 def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,
                 batches: dict[str, list], time_budget_s: float | None) -> dict | None:
     """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
-    from pfp_rl.checkpoint import load_model
+    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, load_model
     from pfp_rl.evaluate import evaluate
     from pfp_rl.model import parameter_counts
     from pfp_rl.sources import MixedSequenceSource, open_datasets
@@ -270,8 +301,10 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
                                      batch_size=config.train.batch_size, present_index=config.data.present_index)
         # A small fixed held-out batch for train's periodic losses and latent-collapse alarms.
         held_out = [torch.cat([batches[scenario][0][:4] for scenario in STUDY_SCENARIOS])]
+        perception = data_root.parent / "perception" / PERCEPTION_CHECKPOINT
         result = train(config, sample=source, eval_batches=held_out, out=run_dir, resume=ckpt.exists(),
                        time_budget_s=time_budget_s, tensorboard=False,
+                       perception_from=perception if perception.exists() else None,
                        progress=settings.jobs == 1 and not settings.quick and sys.stderr.isatty())
         summary = dataclasses.asdict(result)
         if result.stopped != "steps":
@@ -436,6 +469,9 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
     batches = fixed_test_windows(out / "data", base, settings)
     meta["test_windows"] = {s: sum(b.shape[0] for b in bs) for s, bs in batches.items()}
     save_meta()
+    if base.train.pretrain_steps and not (out / "perception").exists():
+        _log(f"pre-training the perception once for every variant ({base.train.pretrain_steps} steps)")
+    shared_perception(settings, data_root=out / "data", out=out)
 
     spent = time.monotonic() - start
     deadline = None if settings.time_budget_s is None else time.time() + settings.time_budget_s - spent

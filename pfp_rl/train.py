@@ -32,10 +32,12 @@ from tqdm.auto import tqdm
 
 from pfp_rl import keys
 from pfp_rl.checkpoint import (
+    PERCEPTION_CHECKPOINT,
     CheckpointError,
     check_same_config,
     checkpoint_config,
     load_checkpoint,
+    load_perception,
     load_state,
     save_checkpoint,
     set_rng_state,
@@ -187,6 +189,7 @@ def train(
     tensorboard: bool | None = None,
     eval_sequences: int = 16,
     compile: bool = False,
+    perception_from: str | Path | None = None,
 ) -> TrainResult:
     """Train ``config``'s model and write checkpoints, logs and a summary under ``out``.
 
@@ -208,6 +211,9 @@ def train(
         compile: ``torch.compile`` the networks (:func:`pfp_rl.compile.compile_model`) before the
             main training loop. Opt-in: on 1 CPU core it gave ~1.1x per step after minutes of
             compilation (docs/PERFORMANCE.md).
+        perception_from: a checkpoint with a pre-trained perception (:func:`pfp_rl.checkpoint.
+            load_perception`, e.g. another run's ``checkpoints/perception.pt``) to start from, frozen,
+            instead of pre-training one: every variant of a study shares one perception.
 
     Raises:
         TrainingDiverged: the loss or gradient became NaN/inf; the last good checkpoint is kept.
@@ -218,7 +224,8 @@ def train(
     try:
         return _train(config, info, sample=sample, eval_batches=eval_batches, data=data, eval_data=eval_data,
                       out=Path(out), resume=resume, time_budget_s=time_budget_s, progress=progress,
-                      tensorboard=tensorboard, eval_sequences=eval_sequences, compile=compile)
+                      tensorboard=tensorboard, eval_sequences=eval_sequences, compile=compile,
+                      perception_from=perception_from)
     finally:
         close_distributed(info)
 
@@ -250,7 +257,7 @@ def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_
 
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
-           eval_sequences: int, compile: bool) -> TrainResult:
+           eval_sequences: int, compile: bool, perception_from) -> TrainResult:
     tc, device, main = config.train, info.device, info.is_main
     ckpt_path = out / "checkpoints" / "latest.pt"
     if info.distributed:
@@ -275,7 +282,10 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     start = time.monotonic()
 
     frozen = bool(payload and payload["extra"].get("perception_frozen"))
-    if tc.pretrain_steps > 0 and payload is None:
+    if perception_from is not None and payload is None:
+        load_perception(model, perception_from)
+        frozen = True
+    elif tc.pretrain_steps > 0 and payload is None:
         bar = tqdm(total=tc.pretrain_steps, desc="pretrain perception", disable=not (progress and main))
 
         def on_step(step: int, losses: dict[str, float]) -> None:
@@ -293,9 +303,13 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
         if info.distributed:
             import torch.distributed as dist
 
-            for tensor in model.parts["perception"].semantic.state_dict().values():
-                dist.broadcast(tensor, src=0)
+            for part in ("perception", "present_heads"):
+                for tensor in (model.parts[part].state_dict().values() if part in model.parts else ()):
+                    dist.broadcast(tensor, src=0)
         frozen = True
+        if main:
+            save_checkpoint(ckpt_path.with_name(PERCEPTION_CHECKPOINT), model=model, optimizer=None, step=0,
+                            config=config, extra={"perception_frozen": True, "pretrain_steps": tc.pretrain_steps})
 
     if compile:
         compile_model(model)

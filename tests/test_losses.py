@@ -378,3 +378,17 @@ def test_conditional_imitation_bad_inputs():
         loss_fn(td)
     with pytest.raises(ValueError, match=r"no entry 'steering'"):
         loss_fn(random_batch(CFG, 2).exclude(keys.STEERING))
+
+
+@pytest.mark.parametrize("detach", [False, True])
+def test_control_gradient_reaches_the_dynamics_only_when_not_detached(detach):
+    cfg = PFPConfig.preset("debug").replace(control={"detach_dynamics": detach})
+    model = build_model(cfg)
+    terms = PFPLoss.from_config(model, cfg)(random_batch(cfg, 2))
+    dynamics = list(model.parts["dynamics"].parameters())
+    grads = torch.autograd.grad(terms["loss_control"], dynamics + list(model.parts["control"].parameters()),
+                                allow_unused=True)
+    on_dynamics = sum(float(g.abs().sum()) for g in grads[: len(dynamics)] if g is not None)
+    on_head = sum(float(g.abs().sum()) for g in grads[len(dynamics):] if g is not None)
+    assert on_head > 0
+    assert (on_dynamics == 0) == detach

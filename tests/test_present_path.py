@@ -1,6 +1,8 @@
 """The present-frame path into the decoders (issue 11): warping, zero-initialised start, causality, pinning."""
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 from torch import nn
@@ -11,6 +13,7 @@ from pfp_rl.losses import PFPLoss
 from pfp_rl.model import build_model
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.present_path import PresentAnchoredDecoders, backward_warp
+from pfp_rl.models.rigid_flow import rigid_flow_field
 from pfp_rl.synthetic import random_batch
 
 
@@ -46,14 +49,15 @@ def test_backward_warp_rejects_mismatched_shapes():
         backward_warp(torch.zeros(1, 3, 8, 8), torch.zeros(1, 3, 8, 8))
 
 
-@pytest.mark.parametrize("path", ["repeat", "warp"])
-def test_zero_initialised_corrections_reproduce_the_present_frame_prediction(path):
-    cfg = _config(path, pinned_class=4)
+@pytest.mark.parametrize("path,stage", [("repeat", -1), ("warp", -1), ("warp", 0)])
+def test_zero_initialised_corrections_reproduce_the_present_frame_prediction(path, stage):
+    cfg = _config(path, pinned_class=4, present_stage=stage)
     model = build_model(cfg).eval()
-    out = model(random_batch(cfg, 2, frames=cfg.data.past_frames))
+    batch = random_batch(cfg, 2, frames=cfg.data.past_frames)
+    out = model(batch.clone())
     heads, encoder = model.parts["present_heads"], model.parts["perception"]
-    present = out.get(keys.FEATURES)[:, cfg.data.present_index, : encoder.semantic_channels]
-    logits, depth = heads(present)
+    pixels = batch.get(keys.PIXELS)[:, cfg.data.present_index]
+    logits, depth = heads(encoder.encode_frames(pixels, stage=cfg.decoder.present_stage))
     n_f = cfg.data.future_frames
     assert torch.equal(out.get(keys.PRED_SEGMENTATION), logits[:, None].expand(-1, n_f, -1, -1, -1))
     torch.testing.assert_close(out.get(keys.PRED_DEPTH), depth[:, None].expand(-1, n_f, -1, -1, -1))
@@ -93,6 +97,8 @@ class _FixedHeads(nn.Module):
 
 
 def _anchored(pinned_class, flow_xy=(1.0, 0.0)):
+    from pfp_rl.models.perception import PerceptionEncoder
+
     """A warp path on 8x8 images: class 1 everywhere, class 2 (the 'ego') at pixel (4, 4), uniform flow."""
     decoders = FutureDecoders(4, num_classes=3, channels=(4, 4, 4), output_size=(8, 8))
     PresentAnchoredDecoders.zero_corrections(decoders, warp=True)
@@ -100,15 +106,16 @@ def _anchored(pinned_class, flow_xy=(1.0, 0.0)):
     logits = torch.full((3, 8, 8), -10.0)
     logits[1] = 10.0
     logits[1, 4, 4], logits[2, 4, 4] = -10.0, 10.0
-    return PresentAnchoredDecoders(decoders.eval(), _FixedHeads(logits), semantic_channels=4, present_index=0,
+    encoder = PerceptionEncoder(stage_channels=(4,), out_channels=4, motion=False)
+    return PresentAnchoredDecoders(decoders.eval(), _FixedHeads(logits), encoder, present_index=0,
                                    warp=True, pinned_class=pinned_class)
 
 
 def test_pinned_class_stays_where_it_is_while_the_scene_moves():
-    g, features = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 4, 2, 2)
-    labels = _anchored(pinned_class=2)(g, features)[0].argmax(-3)  # [1, 3, 8, 8]
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    labels = _anchored(pinned_class=2)(g, pixels)[0].argmax(-3)  # [1, 3, 8, 8]
     assert (labels[0, :, 4, 4] == 2).all()
-    free = _anchored(pinned_class=None)(g, features)[0].argmax(-3)
+    free = _anchored(pinned_class=None)(g, pixels)[0].argmax(-3)
     assert free[0, 0, 4, 5] == 2 and free[0, 2, 4, 7] == 2  # unpinned, the ego drifts one pixel a step
 
 
@@ -145,3 +152,88 @@ def test_the_paper_model_is_unchanged_by_the_option():
     model = build_model(cfg)
     assert "present_heads" not in model.parts
     assert model.parts["decoders"].segmentation.head.weight.abs().sum() > 0  # not zeroed
+
+
+def test_rigid_flow_field_translation_and_rotation():
+    shift = rigid_flow_field(torch.tensor([0.0, 2.0, -1.0]), (4, 6))
+    assert torch.equal(shift[0], torch.full((4, 6), 2.0)) and torch.equal(shift[1], torch.full((4, 6), -1.0))
+    quarter = rigid_flow_field(torch.tensor([math.pi / 2, 0.0, 0.0]), (3, 3))
+    # about the centre pixel (1, 1): the pixel right of it (column 2, row 1) goes below it (column 1, row 2)
+    torch.testing.assert_close(quarter[:, 1, 2], torch.tensor([-1.0, 1.0]))
+    torch.testing.assert_close(quarter[:, 1, 1], torch.zeros(2))
+
+
+def test_rigid_flow_fits_the_static_scene_of_real_labels(tmp_path):
+    # The premise of the rigid head: in the ego's view the static world moves rigidly. Fit (angle, dx, dy)
+    # to the road pixels' flow labels of a real turning episode by least squares; the fit leaves < 0.1 px.
+    from pfp_rl.data import collect_expert_data, load_expert_data
+    from pfp_rl.envs.bev import ROAD
+
+    collect_expert_data(tmp_path / "d", "intersection", 1, seed=1, image_size=(32, 32), duration=4, progress=False)
+    buffer, _ = load_expert_data(tmp_path / "d")
+    frames = buffer[:]
+    road = (frames.get(keys.SEGMENTATION) == ROAD) & frames.get(keys.FLOW_VALID)[:, 0]
+    residuals = []
+    for i in range(len(frames) - 1):
+        flow = frames.get(keys.FLOW)[i]
+        rows, cols = torch.nonzero(road[i], as_tuple=True)
+        x, y = cols.double() - 15.5, rows.double() - 15.5
+        # small-angle linearisation: fx = -a*y + dx, fy = a*x + dy, then the exact field from the solution
+        design = torch.cat([torch.stack([-y, torch.ones_like(x), torch.zeros_like(x)], 1),
+                            torch.stack([x, torch.zeros_like(x), torch.ones_like(x)], 1)])
+        target = torch.cat([flow[0, rows, cols], flow[1, rows, cols]]).double()
+        motion = torch.linalg.lstsq(design, target[:, None]).solution[:, 0]
+        field = rigid_flow_field(motion.float(), (32, 32))[:, rows, cols]
+        residuals.append((field - flow[:, rows, cols]).norm(dim=0).mean())
+    assert max(residuals) < 0.1, residuals
+
+
+def test_a_rigid_flow_model_also_starts_at_the_present_frame():
+    cfg = _config("warp", pinned_class=4, rigid_flow=True)
+    model = build_model(cfg).eval()
+    assert "rigid_flow" in model.parts
+    out = model(random_batch(cfg, 2, frames=cfg.data.past_frames))
+    assert torch.equal(out.get(keys.PRED_FLOW), torch.zeros_like(out.get(keys.PRED_FLOW)))
+    with pytest.raises(ValueError, match="rigid_flow=True needs decoder.present_path='warp'"):
+        _config("repeat", rigid_flow=True)
+
+
+def test_present_heads_on_a_finer_stage_read_its_features():
+    cfg = _config("warp", present_stage=0)
+    model = build_model(cfg)
+    encoder = model.parts["perception"]
+    features = encoder.encode_frames(torch.zeros(2, 3, 32, 32, dtype=torch.uint8), stage=0)
+    assert features.shape == (2, cfg.perception.stage_channels[0], 16, 16)
+    assert model.parts["present_heads"].segmentation.up1[0].in_channels == cfg.perception.stage_channels[0]
+    with pytest.raises(ValueError, match=r"decoder.present_stage must be -1 .* in \[0, 1\], got 2"):
+        _config("warp", present_stage=2)
+
+
+def test_with_present_flow_every_future_frame_starts_at_the_observed_flow():
+    cfg = _config("warp", present_flow=True)
+    model = build_model(cfg).eval()
+    batch = random_batch(cfg, 2, frames=cfg.data.past_frames)
+    out = model(batch.clone())
+    anchored = PresentAnchoredDecoders(model.parts["decoders"], model.parts["present_heads"], model.parts["perception"],
+                                       present_index=cfg.data.present_index, warp=True,
+                                       present_flow=model.parts["present_flow"])
+    observed = anchored.observed_flow(batch.get(keys.PIXELS))
+    assert observed.abs().sum() > 0
+    torch.testing.assert_close(out.get(keys.PRED_FLOW), observed[:, None].expand_as(out.get(keys.PRED_FLOW)))
+
+
+def test_present_flow_is_pretrained_on_frame_pairs_and_frozen():
+    from pfp_rl.pretrain import observed_flow_epe, pretrain_perception
+
+    cfg = _config("warp", present_flow=True)
+    model = build_model(cfg)
+    before = [p.clone() for p in model.parts["present_flow"].parameters()]
+    held_out = [random_batch(cfg, 2, seed=123)]
+    losses = pretrain_perception(model, lambda: random_batch(cfg, 2, seed=int(torch.randint(0, 100, ()))), steps=2,
+                                 eval_batches=held_out)
+    assert "pretrain_flow" in losses and losses["pretrain_flow_epe"] == pytest.approx(observed_flow_epe(model, held_out))
+    after = list(model.parts["present_flow"].parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    assert all(not p.requires_grad for p in after)
+    with pytest.raises(ValueError, match="present_flow=True needs decoder.present_path='warp'"):
+        _config("repeat", present_flow=True)

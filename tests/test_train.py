@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pfp_rl.checkpoint import CheckpointError, load_checkpoint, load_model
+from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
 from pfp_rl.config import PFPConfig
 from pfp_rl.distributed import weights_digest
 from pfp_rl.model import build_model
@@ -63,6 +63,26 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
     a, b = (load_model(tmp_path / d / "checkpoints" / "latest.pt") for d in ("full", "split"))
     assert weights_digest(a) == weights_digest(b)
     assert not any(p.requires_grad for p in a.parts["perception"].semantic.parameters())  # frozen after pre-training
+
+
+def test_a_second_run_starts_from_the_first_runs_pretrained_perception(tmp_path):
+    cfg = _config(pretrain_steps=2, steps=2).replace(decoder={"present_path": "warp", "pinned_class": 4})
+    _train(cfg, tmp_path / "first")
+    perception = tmp_path / "first" / "checkpoints" / PERCEPTION_CHECKPOINT
+    assert perception.exists()
+    second = _train(cfg.replace(train={"seed": 1}), tmp_path / "second", perception_from=perception)
+    a, b = load_model(perception), load_model(second.checkpoint)
+    pairs = [(a.parts["present_heads"], b.parts["present_heads"]),
+             (a.parts["perception"].semantic, b.parts["perception"].semantic)]
+    for x, y in ((x, y) for one, two in pairs for x, y in zip(one.parameters(), two.parameters())):
+        assert torch.equal(x, y) and not y.requires_grad
+    assert not (tmp_path / "second" / "logs" / "scalars" / "pretrain").exists()  # no pre-training of its own
+
+
+def test_perception_from_a_run_without_pretraining_is_a_clear_error(tmp_path):
+    first = _train(_config(steps=1), tmp_path / "first")
+    with pytest.raises(CheckpointError, match="holds no pre-trained perception"):
+        _train(_config(steps=1), tmp_path / "second", perception_from=first.checkpoint)
 
 
 def test_an_existing_run_needs_resume_and_a_matching_config(tmp_path):

@@ -84,6 +84,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks (opt-in: ~1.1x per step on CPU after minutes of compiling)")
+    p.add_argument("--perception-from", default=None, metavar="CKPT",
+                   help="start from this checkpoint's pre-trained, frozen perception instead of pre-training "
+                        "(e.g. another run's checkpoints/perception.pt)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -96,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
     config = build_config(args)
     result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
                    resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
-                   time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile)
+                   time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile,
+                   perception_from=args.perception_from)
     if result.rank_digests and len(result.rank_digests) > 1 and len(set(result.rank_digests)) > 1:
         print("pfp-rl train: warning: ranks ended with different weights", file=sys.stderr)
     if os.environ.get("RANK", "0") == "0":

@@ -67,6 +67,7 @@ class PerceptionEncoder(nn.Module):
             )
         self.in_channels = in_channels
         self.out_channels = out_channels
+        self.stage_channels, self.blocks_per_stage = tuple(stage_channels), blocks_per_stage
         self.downsample = 2 ** len(stage_channels)
         semantic_channels = out_channels - motion_channels if motion else out_channels
         self.semantic = nn.Sequential(
@@ -103,9 +104,20 @@ class PerceptionEncoder(nn.Module):
             return pixels.float().div_(255.0)
         return pixels.float()
 
-    def encode_frames(self, images: torch.Tensor) -> torch.Tensor:
-        """Semantic features of independent frames: [N, 3, H, W] -> [N, C_sem, h, w]."""
-        return self.semantic(self.normalise(images))
+    def encode_frames(self, images: torch.Tensor, *, stage: int = -1) -> torch.Tensor:
+        """Semantic features of independent frames: [N, 3, H, W] -> [N, C_sem, h, w].
+
+        With ``stage=k >= 0``, the output of the k-th stride-2 stage of the semantic branch instead:
+        [N, stage_channels[k], H / 2**(k+1), W / 2**(k+1)] (finer features for the present heads).
+        """
+        x = self.normalise(images)
+        if stage < 0:
+            return self.semantic(x)
+        return self.semantic[0][: (stage + 1) * (1 + self.blocks_per_stage)](x)
+
+    def features_channels(self, stage: int = -1) -> int:
+        """Channels of :meth:`encode_frames`'s output at ``stage``."""
+        return self.semantic_channels if stage < 0 else self.stage_channels[stage]
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         self._check(pixels)
