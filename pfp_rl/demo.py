@@ -5,6 +5,7 @@
     OUT/data/<scenario>, OUT/data/test_<scenario>   training and held-out expert datasets
     OUT/run/                                        the training run (checkpoints, logs)
     OUT/run/eval/eval.md, eval.json                 Tables 1, 2 and 4 with the Repeat-frame baseline
+    OUT/shipped_eval/eval.md, eval.json             the same for the shipped model, on the same windows
     OUT/run/pictures/sequence_<i>.png, .gif         sampled futures (Figs. 4-5)
     OUT/demo_summary.json                           the stage times and where everything is
 
@@ -48,7 +49,7 @@ class DemoSize:
 DEMO_SIZES = {
     "full": DemoSize(preset="cpu", episodes={"intersection": 20, "roundabout": 20},
                      test_episodes={"intersection": 4, "roundabout": 4}, steps=600, batch_size=4,
-                     pretrain_steps=300, train_minutes=5.0, eval_sequences=32, pictures=3),
+                     pretrain_steps=1000, train_minutes=6.0, eval_sequences=32, pictures=3),
     "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
                       test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
                       train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0),
@@ -121,6 +122,13 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     report = evaluate_checkpoint(ckpt, test_paths, sequences=size.eval_sequences, batch_size=8, num_samples=4,
                                  device=device)
     md, js = write_report(report, run_dir / "eval")
+    shipped = None
+    if not quick:  # a few minutes of training are not the shipped hour: show both, on the same windows
+        from pfp_rl.study import default_checkpoint
+
+        shipped = evaluate_checkpoint(default_checkpoint("model"), test_paths, sequences=size.eval_sequences,
+                                      batch_size=8, num_samples=4, device=device)
+        write_report(shipped, out / "shipped_eval")
     times["evaluate"] = time.monotonic() - start
 
     start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
@@ -136,11 +144,16 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
         "data": [str(p) for p in train_paths], "test_data": [str(p) for p in test_paths],
         "checkpoint": str(ckpt), "steps": result.step, "stopped": result.stopped,
         "eval_markdown": str(md), "eval_json": str(js), "pictures": [str(p) for p in pictures],
+        "shipped_eval_markdown": None if shipped is None else str(out / "shipped_eval" / "eval.md"),
         "seconds": {k: round(v, 1) for k, v in times.items()}, "total_seconds": round(sum(times.values()), 1),
         "torch_threads": torch.get_num_threads(),
     }
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print("\n" + format_markdown(report, per_horizon=False))
+    if shipped is not None:
+        print(f"The shipped model ({shipped['checkpoint']}, trained for an hour by the README's recipe) on the same "
+              f"held-out windows, for comparison (also in {out / 'shipped_eval'}):\n")
+        print(format_markdown(shipped, per_horizon=False))
     print("== done ==")
     print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
           + f" (total {sum(times.values()) / 60:.1f} min)")

@@ -16,6 +16,10 @@ from pfp_rl.config import (
 )
 
 
+EGO_CLASS = 4
+"""The ego's class in ``pfp_rl.envs.bev.CLASSES`` (not imported: presets load without highway-env)."""
+
+
 def _debug() -> PFPConfig:
     return PFPConfig(
         name="debug",
@@ -38,12 +42,19 @@ def _cpu() -> PFPConfig:
         dynamics=DynamicsConfig(channels=(32, 36, 40, 44), residual_convs=1),
         distribution=DistributionConfig(latent_dim=16, channels=(32, 32)),
         future=FutureConfig(layers=3, residual_convs=1),
-        decoder=DecoderConfig(channels=(16, 16, 8)),
-        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16)),
-        # A CPU budget of minutes, not the paper's 200k steps: a higher learning rate and single-frame
-        # pre-training of perception. Measured on the demo's data (4 min of training each, 270-290
-        # steps): lr 1e-3 with 300 pre-training steps reached 0.18 future mIoU, lr 3e-4 with 40 0.05.
-        train=TrainConfig(lr=1e-3, batch_size=8, steps=2000, pretrain_steps=300, eval_every=250,
+        # The recipe of issue 11 (docs/LEARNING.md has each choice's A/B): the future is the present frame's
+        # own prediction (heads on the finer stage-1 features) warped along the predicted flow, which adds
+        # the ego's rigid motion, and corrected from g; the ego (class 4 of pfp_rl.envs.bev.CLASSES) is pinned.
+        decoder=DecoderConfig(channels=(16, 16, 8), present_path="warp", pinned_class=EGO_CLASS, present_stage=1,
+                              rigid_flow=True),
+        # Control in the units of the expert data (speed 6.3 +- 2.6 m/s, steering std 0.2 rad, measured on
+        # the intersection + roundabout training sets), its gradient kept out of the shared trunk.
+        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16), speed_offset=6.3,
+                              speed_scale=2.6, steering_scale=0.2, detach_dynamics=True),
+        # A CPU budget of an hour, not the paper's 200k steps: lr 1e-3, and 2000 single-frame pre-training
+        # steps, where the held-out single-frame mIoU of the stage-1 heads stops rising (0.90 at 1500, 0.92
+        # at 2750; docs/LEARNING.md).
+        train=TrainConfig(lr=1e-3, batch_size=8, steps=4000, pretrain_steps=2000, eval_every=250,
                           checkpoint_every=250, log_every=25),
     )
 

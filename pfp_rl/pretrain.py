@@ -91,7 +91,7 @@ def observed_flow_epe(model: PFPModel, batches: list[TensorDictBase], *, device:
     return float(torch.cat(errors).nanmean())
 
 
-def _observed_flow_loss(model: PFPModel, batch: TensorDictBase, device, *, pairs: int = 4) -> torch.Tensor:
+def _observed_flow_loss(model: PFPModel, batch: TensorDictBase, device, *, pairs: int = 2) -> torch.Tensor:
     """Huber loss of the flow estimator on ``pairs`` random frame pairs (f-1, f) of each sequence, against
     the flow label of frame f-1 (its displacement to f): what the frames show, no future needed. The
     estimator is small, so more pairs per step cost little and steady its training."""

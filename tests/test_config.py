@@ -79,3 +79,16 @@ def test_ablations_only_apply_to_the_temporal_block():
 def test_receptive_field_per_temporal_model(model, expected):
     # debug: 2 layers with k_t = 2
     assert PFPConfig.preset("debug").replace(dynamics={"model": model}).dynamics.receptive_field == expected
+
+
+def test_cpu_preset_is_the_learning_recipe_and_paper_stays_faithful():
+    from pfp_rl.envs.bev import EGO
+    from pfp_rl.presets import EGO_CLASS
+
+    assert EGO_CLASS == EGO
+    cpu, paper = PFPConfig.preset("cpu"), PFPConfig.preset("paper")
+    assert (cpu.decoder.present_path, cpu.decoder.pinned_class, cpu.decoder.present_stage) == ("warp", EGO, 1)
+    assert cpu.control.detach_dynamics and cpu.control.speed_scale != 1.0 and cpu.train.pretrain_steps >= 1500
+    assert paper.decoder.present_path == "none" and not paper.control.detach_dynamics
+    assert (paper.control.speed_offset, paper.control.speed_scale, paper.control.steering_scale) == (0.0, 1.0, 1.0)
+    assert paper.loss.gamma_future == 0.6

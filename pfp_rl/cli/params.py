@@ -8,10 +8,11 @@ from pfp_rl.model import build_model, parameter_counts
 
 # Appendix A: "Dynamics and present/future distributions 0.8M, future prediction 3.5M, control 0.7M".
 PAPER_COUNTS: dict[str, tuple[tuple[str, ...], float | None]] = {
-    "perception": (("perception",), 25.3e6),
+    # with the present path, the perception's single-frame heads and flow estimator (PWC-Net's stand-in)
+    "perception": (("perception", "present_heads", "present_flow"), 25.3e6),
     "dynamics + distributions": (("dynamics", "present", "future"), 0.8e6),
     "future prediction": (("predictor",), 3.5e6),
-    "decoders": (("decoders",), None),
+    "decoders": (("decoders", "rigid_flow"), None),
     "control": (("control",), 0.7e6),
 }
 

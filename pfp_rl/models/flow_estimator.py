@@ -18,7 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pfp_rl.models.layers import ConvBnReLU, ResidualBlock2d
+from pfp_rl.models.layers import ConvBnReLU, Freezable, ResidualBlock2d
 from pfp_rl.models.rigid_flow import rigid_flow_field
 
 __all__ = ["FlowEstimator", "cost_volume"]
@@ -41,7 +41,7 @@ def cost_volume(present: torch.Tensor, previous: torch.Tensor, max_displacement:
     return torch.stack(costs, 1)
 
 
-class FlowEstimator(nn.Module):
+class FlowEstimator(Freezable, nn.Module):
     """Flow from frame t-1 to frame t, estimated from the two frames.
 
     Args:
@@ -51,6 +51,8 @@ class FlowEstimator(nn.Module):
     Shapes:
         previous, current [N, 3, H, W] (uint8 or float in [0, 1]) -> flow [N, 2, H, W] in pixels
         (channel 0 = column, 1 = row), the displacement of each pixel of ``previous`` to ``current``
+
+    Pre-trained with the perception, then frozen (:meth:`freeze`), as the paper freezes PWC-Net.
 
     Examples:
         >>> net = FlowEstimator(channels=8, max_displacement=2)
@@ -67,16 +69,6 @@ class FlowEstimator(nn.Module):
                                   ResidualBlock2d(channels))
         self.residual = nn.Conv2d(channels, 2, 3, padding=1)
         self.ego_motion = nn.Linear(channels, 3)
-
-    def freeze(self) -> None:
-        """Freeze the pre-trained estimator (as the paper freezes PWC-Net); BatchNorm stays in eval mode."""
-        for p in self.parameters():
-            p.requires_grad_(False)
-        self._frozen = True
-        self.eval()
-
-    def train(self, mode: bool = True) -> FlowEstimator:
-        return super().train(mode and not getattr(self, "_frozen", False))
 
     @staticmethod
     def _normalise(images: torch.Tensor) -> torch.Tensor:

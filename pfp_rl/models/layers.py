@@ -80,3 +80,21 @@ def flatten_batch(x: torch.Tensor, feature_dims: int) -> tuple[torch.Tensor, tor
 def unflatten_batch(x: torch.Tensor, lead: torch.Size) -> torch.Tensor:
     """Inverse of :func:`flatten_batch`."""
     return x.reshape(*lead, *x.shape[1:])
+
+
+class Freezable:
+    """Mixin for a pre-trained ``nn.Module`` that is frozen afterwards (as the paper freezes its encoders).
+
+    :meth:`freeze` stops its parameters training and keeps its BatchNorm layers in eval mode through later
+    ``train()`` calls of the model around it.
+    """
+
+    def freeze(self) -> None:
+        for p in self.parameters():
+            p.requires_grad_(False)
+        self._frozen = True
+        self.eval()
+
+    def train(self, mode: bool = True):
+        return super().train(mode and not getattr(self, "_frozen", False))
+

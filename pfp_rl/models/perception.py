@@ -15,7 +15,7 @@ import torch
 from torch import nn
 
 from pfp_rl.models.decoders import Decoder, PositiveDepth
-from pfp_rl.models.layers import ConvBnReLU, ResidualBlock2d, flatten_batch, unflatten_batch
+from pfp_rl.models.layers import ConvBnReLU, Freezable, ResidualBlock2d, flatten_batch, unflatten_batch
 
 
 def _strided_stages(in_channels: int, stage_channels: tuple[int, ...], blocks_per_stage: int) -> nn.Sequential:
@@ -147,7 +147,7 @@ class PerceptionEncoder(nn.Module):
         return self
 
 
-class SingleFrameHeads(nn.Module):
+class SingleFrameHeads(Freezable, nn.Module):
     """Single-frame segmentation and depth decoders for pre-training the semantic branch.
 
     Thrown away after pre-training in the paper's model; kept, frozen, as the present frame's
@@ -166,13 +166,3 @@ class SingleFrameHeads(nn.Module):
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.segmentation(features), self.depth(features)
-
-    def freeze(self) -> None:
-        """Freeze the (pre-trained) heads with the semantic branch; BatchNorm stays in eval mode."""
-        for p in self.parameters():
-            p.requires_grad_(False)
-        self._frozen = True
-        self.eval()
-
-    def train(self, mode: bool = True) -> SingleFrameHeads:
-        return super().train(mode and not getattr(self, "_frozen", False))
