@@ -66,3 +66,8 @@ CONTROL_STEERING_RATE = (CONTROL, "steering_rate")
 
 # World-model env state -----------------------------------------------------
 HIDDEN = "hidden"  # future predictor recurrent state g_t^{t+i}, [*, D, Cd, h, w]
+ANCHOR = "anchor"  # imagined rollouts of a present-path model (pfp_rl.models.present_path):
+ANCHOR_PRESENT = (ANCHOR, "present")  # the present frame's logits and log-depth, [*, K + 1, H, W]
+ANCHOR_KEEP = (ANCHOR, "keep")  # 1 - p(pinned class), [*, 1, H, W]
+ANCHOR_OBSERVED_FLOW = (ANCHOR, "observed_flow")  # flow seen from t-1 to t, [*, 2, H, W]
+ANCHOR_DISPLACEMENT = (ANCHOR, "displacement")  # composed displacement from the present, [*, 2, H, W]

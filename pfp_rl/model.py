@@ -184,6 +184,12 @@ class PFPModel(TensorDictSequential):
     def probabilistic(self) -> bool:
         return self.config.distribution.probabilistic
 
+    @property
+    def present_path(self) -> PresentAnchoredDecoders | None:
+        """The decoding stage anchored on the present frame (``config.decoder.present_path``), or None."""
+        return next((m.module for m in self.module if isinstance(getattr(m, "module", None), PresentAnchoredDecoders)),
+                    None)
+
     def freeze_perception(self) -> None:
         """Freeze the pre-trained perception: the semantic branch and, with a present path, its heads (and
         with ``decoder.present_flow`` the flow estimator)."""

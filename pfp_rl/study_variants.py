@@ -93,8 +93,7 @@ def study_variants() -> list[Variant]:
     Block trained with the control loss alone ("ours w/o future prediction", Table 4); the
     ablations (i)-(iv) are probabilistic Temporal Blocks ((v) is ``temporal_block-prob``); ``planner``
     is ``temporal_block-prob`` with action conditioning, which the planner needs (a separate model:
-    its future predictor sees the future actions, which would flatter it in Table 1) and decodes without
-    the present path, which :class:`~pfp_rl.envs.world_model.PFPWorldModelEnv` does not carry yet.
+    its future predictor sees the future actions, which would flatter it in Table 1).
     """
     det = {"distribution": {"probabilistic": False}}
     prob = {"distribution": {"probabilistic": True}}
@@ -116,8 +115,6 @@ def study_variants() -> list[Variant]:
         if ablation != "v":
             variants.append(Variant(f"ablation-{ablation}", ABLATION_LABELS[ablation],
                                     {"dynamics": {"model": "temporal_block", "ablation": ablation}, **prob}))
-    # The world-model env imagines from g alone (no present path yet), so the planner's model is the paper's.
     variants.append(Variant("planner", "Temporal Block, action-conditioned",
-                            {"dynamics": {"model": "temporal_block"}, **prob, "future": {"action_conditioning": True},
-                             "decoder": {"present_path": "none", "rigid_flow": False}}))
+                            {"dynamics": {"model": "temporal_block"}, **prob, "future": {"action_conditioning": True}}))
     return variants

@@ -97,3 +97,19 @@ def test_bad_input_gives_clear_errors(quick_demo, tmp_path):
     broken.write_bytes((out / "run" / "checkpoints" / "latest.pt").read_bytes()[:2000])
     ev = _cli("eval", "--checkpoint", str(broken), "--data", str(data))
     assert ev.returncode == 2 and "truncated or corrupt" in ev.stderr
+
+
+@pytest.mark.slow
+def test_model_report_writes_per_scenario_tables(quick_demo, tmp_path):
+    out, proc = quick_demo
+    assert proc.returncode == 0
+    report = tmp_path / "MODEL.md"
+    run = subprocess.run([sys.executable, str(REPO / "benchmarks" / "model_report.py"), "--checkpoint",
+                          str(out / "run" / "checkpoints" / "latest.pt"), "--data", str(out / "data" / "test_intersection"),
+                          "--sequences", "2", "--out", str(report)],
+                         env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=170)
+    assert run.returncode == 0, run.stderr[-3000:]
+    text = report.read_text()
+    assert "### intersection" in text and "Repeat frame" in text and "Constant motion" in text
+    assert "Per-class IoU" in text and "Samples differ on" in text
+    assert json.loads(report.with_suffix(".json").read_text())["intersection"]["report"]["sequences"] == 2

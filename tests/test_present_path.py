@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from tensordict import TensorDict
 from torch import nn
 
 from pfp_rl import keys
@@ -134,11 +135,46 @@ def test_present_path_trains_end_to_end_and_the_perception_stays_frozen():
     assert flow_head.grad is not None and flow_head.grad.abs().sum() > 0
 
 
-def test_world_model_env_refuses_a_present_path_model_clearly():
+def _trained_looking(model):
+    """Random weights in the zero-initialised heads, so the warp and the corrections do something (the rigid
+    motion kept small: a random angle would swing the image corners by pixels)."""
+    with torch.no_grad():
+        for part, scale in (("decoders", 0.1), ("rigid_flow", 0.005)):
+            for p in model.parts[part].parameters():
+                p.add_(scale * torch.randn_like(p))
+    return model
+
+
+def test_world_model_env_imagines_what_the_model_predicts():
+    from torchrl.envs.utils import check_env_specs
+
     from pfp_rl.envs.world_model import PFPWorldModelEnv
 
-    with pytest.raises(ValueError, match="present_path='none'"):
-        PFPWorldModelEnv(build_model(_config("warp")))
+    torch.manual_seed(0)
+    cfg = _config("warp", pinned_class=4, rigid_flow=True, present_flow=True).replace(
+        future={"action_conditioning": True})
+    model = _trained_looking(build_model(cfg)).eval()
+    batch = random_batch(cfg, 2)
+    batch.set(keys.LATENT, torch.randn(2, cfg.distribution.latent_dim))
+    t, n_f = cfg.data.present_index, cfg.data.future_frames
+    direct = model(batch.clone())
+    context = TensorDict({keys.PIXELS: batch.get(keys.PIXELS)[:, : cfg.data.past_frames],
+                          keys.LATENT: batch.get(keys.LATENT)}, batch_size=[2])
+    env = PFPWorldModelEnv(model)
+    check_env_specs(PFPWorldModelEnv(model, context=context[0]))
+    state = env.reset(context)
+    actions = batch.get(keys.ACTION)[:, t : t + n_f]
+    step = {"i": 0}
+
+    def policy(td):
+        td.set(keys.ACTION, actions[:, step["i"]])
+        step["i"] += 1
+        return td
+
+    out = env.rollout(n_f, policy=policy, tensordict=state, auto_reset=False, break_when_any_done=False)
+    # The env decodes one frame per call and the model all at once: oneDNN's convolutions differ by ~1e-4.
+    for key in (keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW):
+        torch.testing.assert_close(out["next", key], direct.get(key), atol=1e-3, rtol=1e-3)
 
 
 def test_unknown_present_path_is_refused():
@@ -237,3 +273,18 @@ def test_present_flow_is_pretrained_on_frame_pairs_and_frozen():
     assert all(not p.requires_grad for p in after)
     with pytest.raises(ValueError, match="present_flow=True needs decoder.present_path='warp'"):
         _config("repeat", present_flow=True)
+
+
+def test_torchrl_cem_plans_in_a_present_path_world_model():
+    from torchrl.modules import CEMPlanner
+
+    from pfp_rl.envs.world_model import PFPWorldModelEnv
+
+    torch.manual_seed(0)
+    cfg = _config("warp", pinned_class=4, rigid_flow=True).replace(future={"action_conditioning": True})
+    model = _trained_looking(build_model(cfg)).eval()
+    context = TensorDict({keys.PIXELS: random_batch(cfg, 1, frames=cfg.data.past_frames).get(keys.PIXELS)[0]}, [])
+    env = PFPWorldModelEnv(model, context=context)
+    planner = CEMPlanner(env, planning_horizon=3, optim_steps=2, num_candidates=6, top_k=2)
+    action = planner(env.reset()).get(keys.ACTION)
+    assert action.shape == (2,) and action.abs().max() <= 1.0

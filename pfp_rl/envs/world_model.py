@@ -44,6 +44,7 @@ from pfp_rl import keys
 from pfp_rl.envs.bev import CLASSES, EGO, OBSTACLE, OFF_ROAD, VEHICLE, BEVSpec
 from pfp_rl.model import LatentSampler, PFPModel
 from pfp_rl.models.decoders import FutureDecoders
+from pfp_rl.models.present_path import PresentAnchoredDecoders
 
 PREDICTIONS: tuple[str, ...] = FutureDecoders.HEADS
 # What SceneReward measured at each step, kept in the observation (drive metrics, pictures).
@@ -138,6 +139,30 @@ class SceneReward(nn.Module):
         return reward, collision > self.collision_threshold, collision, off_road, progress
 
 
+class AnchoredImaginationStep(nn.Module):
+    """One imagined step of a model with a present path: the future feature, then the present frame's
+    prediction moved by the composed displacement and corrected (:meth:`PresentAnchoredDecoders.step`).
+
+    Shapes:
+        hidden [*, D, C_d, h, w], latent [*, L], the anchor entries ([*, K + 1 | 1 | 2, H, W]),
+        displacement [*, 2, H, W], action [*, A] (ignored unless action-conditioned) -> hidden, the
+        displacement and the decoded ``outputs``, each [*, C, H, W]
+    """
+
+    def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, *,
+                 outputs: Sequence[str] = PREDICTIONS) -> None:
+        super().__init__()
+        self.predictor, self.decoders = predictor, decoders
+        self.outputs = tuple(outputs)
+
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, action=None):
+        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
+        anchor = {"present": present, "keep": keep, "observed_flow": observed_flow}
+        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement)
+        decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
+        return (hidden, displacement, *(decoded[o] for o in self.outputs))
+
+
 class ImaginationStep(nn.Module):
     """One imagined step with the model's own future predictor and decoders.
 
@@ -155,6 +180,9 @@ class ImaginationStep(nn.Module):
     def forward(self, hidden: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None):
         g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
         return (hidden, *self.decoders.decode(g, self.outputs))
+
+
+ANCHOR_KEYS = (keys.ANCHOR_PRESENT, keys.ANCHOR_KEEP, keys.ANCHOR_OBSERVED_FLOW, keys.ANCHOR_DISPLACEMENT)
 
 
 def _as_context(context: TensorDictBase | Mapping | None) -> TensorDictBase | None:
@@ -199,21 +227,24 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if "segmentation" not in outputs:
             raise ValueError(f"outputs must include 'segmentation' (the reward reads it), got {tuple(outputs)}.")
         cfg = model.config
-        if cfg.decoder.present_path != "none":
-            raise ValueError(
-                f"PFPWorldModelEnv imagines step by step from g alone; this model decodes through its present "
-                f"frame (decoder.present_path={cfg.decoder.present_path!r}), which imagined steps do not carry yet. "
-                f"Use a model built with decoder.present_path='none' (as the shipped planner checkpoint is).")
         outputs = tuple(o for o in PREDICTIONS if o in outputs)
         if device is None:
             device = next(model.parameters()).device
         parts = model.parts
         reward = reward if reward is not None else SceneReward.from_bev_spec(BEVSpec(tuple(cfg.data.image_size)))
         pred_keys = [(keys.PREDICTION, o) for o in outputs]
-        step_in = [keys.HIDDEN, keys.LATENT] + ([keys.ACTION] if cfg.future.action_conditioning else [])
+        action_in = [keys.ACTION] if cfg.future.action_conditioning else []
+        present_path = model.present_path
+        if present_path is None:
+            step = TensorDictModule(ImaginationStep(parts["predictor"], parts["decoders"], outputs=outputs),
+                                    in_keys=[keys.HIDDEN, keys.LATENT, *action_in], out_keys=[keys.HIDDEN, *pred_keys])
+        else:  # the anchor rides along in the observation, the displacement grows step by step
+            step = TensorDictModule(
+                AnchoredImaginationStep(parts["predictor"], present_path, outputs=outputs),
+                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, *action_in],
+                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, *pred_keys])
         world_model = TensorDictSequential(
-            TensorDictModule(ImaginationStep(parts["predictor"], parts["decoders"], outputs=outputs),
-                             in_keys=step_in, out_keys=[keys.HIDDEN, *pred_keys]),
+            step,
             TensorDictModule(reward, in_keys=[keys.PRED_SEGMENTATION] + ([keys.PRED_FLOW] if "flow" in outputs else []),
                              out_keys=[keys.REWARD, keys.TERMINATED, COLLISION_RISK, OFF_ROAD_MASS, PROGRESS]),
             _DoneFromTerminated(),
@@ -221,6 +252,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
         self.config, self.outputs, self.observe_predictions = cfg, outputs, bool(observe_predictions)
         self.reward_module = reward
+        self._anchoring = (present_path,)  # a stage of the world model already: not registered twice
         self._encoder = self._build_encoder(model)
         self._predictor = parts["predictor"]
         self.set_context(context)
@@ -250,6 +282,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
             IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (COLLISION_RISK, OFF_ROAD_MASS, PROGRESS)}),
         }
+        if self._anchoring[0] is not None:
+            k = cfg.data.num_classes
+            observation[keys.ANCHOR] = Composite({
+                "present": Unbounded((k + 1, h, w)), "keep": Unbounded((1, h, w)),
+                "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w))})
         if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
             observation[keys.PREDICTION] = Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs})
         self.observation_spec = Composite(observation, device=self.device)
@@ -315,6 +352,10 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         )
         zeros = self.observation_spec.zero(lead)
         out.update(zeros.exclude(keys.HIDDEN, keys.LATENT))
+        if self._anchoring[0] is not None:
+            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS))
+            for name, value in anchor.items():
+                out.set((keys.ANCHOR, name), value)
         out.update(self.full_done_spec.zero(lead))
         return out
 
@@ -337,5 +378,5 @@ class _DoneFromTerminated(TensorDictModuleBase):
         return tensordict.set(keys.DONE, tensordict.get(keys.TERMINATED).clone())
 
 
-__all__ = ["COLLISION_RISK", "OFF_ROAD_MASS", "PREDICTIONS", "PROGRESS", "ImaginationStep",
+__all__ = ["COLLISION_RISK", "OFF_ROAD_MASS", "PREDICTIONS", "PROGRESS", "AnchoredImaginationStep", "ImaginationStep",
            "PFPWorldModelEnv", "SceneReward", "ego_ring_mask"]

@@ -146,28 +146,58 @@ class PresentAnchoredDecoders(nn.Module):
         current, _ = flatten_batch(pixels[..., t, :, :, :], 3)
         return unflatten_batch(self.present_flow(previous, current), lead)
 
-    def forward(self, g: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def anchor(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+        """What every future frame is anchored on, computed once from the context.
+
+        Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
+        ([*, 1, H, W]: 1 - p(pinned class), or ones) and ``observed_flow`` ([*, 2, H, W]: the flow the
+        estimator saw from t-1 to t, or zeros), from pixels [*, S, 3, H, W].
+        """
         logits, log_depth = self.present(pixels)
+        keep = torch.ones_like(log_depth)
+        if self.pinned_class is not None:
+            keep = 1.0 - logits.softmax(-3)[..., self.pinned_class : self.pinned_class + 1, :, :]
+        observed = (self.observed_flow(pixels) if self.present_flow is not None
+                    else torch.zeros(*log_depth.shape[:-3], 2, *log_depth.shape[-2:], device=log_depth.device))
+        return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
+
+    def corrections(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """From future features g [*, C_d, h, w]: (logit correction [*, K, H, W], log-depth correction
+        [*, 1, H, W], flow [*, 2, H, W] before the observed flow and the pin)."""
         seg_correction, depth_correction, flow = self.decoders.decode(g, FutureDecoders.HEADS, positive_depth=False)
-        state = torch.cat([logits, log_depth], dim=-3)  # [*, K + 1, H, W]
-        n_f, k = g.shape[-4], logits.shape[-3]
         if self.rigid_flow is not None:
             flow = flow + self.rigid_flow(g)
-        if self.present_flow is not None:
-            flow = flow + self.observed_flow(pixels).unsqueeze(-4)
-        if not self.warp:
-            anchored = state.unsqueeze(-4).expand(*state.shape[:-3], n_f, *state.shape[-3:])
-        else:
-            if self.pinned_class is not None:  # the pinned class neither moves nor has flow
-                flow = flow * (1.0 - logits.softmax(-3)[..., None, self.pinned_class : self.pinned_class + 1, :, :])
-            # The displacements compose into one field per horizon and the present is sampled once from
-            # it: repeated bilinear resampling would blur thin lane markings away within a few steps.
-            total, steps = torch.zeros_like(flow[..., 0, :, :, :]), []
-            for i in range(n_f):
-                step = flow[..., i, :, :, :]
-                total = step + backward_warp(total, step)
-                steps.append(backward_warp(state, total))
-            anchored = torch.stack(steps, dim=-4)
-        segmentation = anchored[..., :k, :, :] + seg_correction
-        depth = (anchored[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
-        return segmentation, depth, flow
+        return seg_correction, depth_correction, flow
+
+    def anchored_step(self, anchor: dict[str, torch.Tensor], seg_correction: torch.Tensor,
+                      depth_correction: torch.Tensor, flow: torch.Tensor, displacement: torch.Tensor
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One future frame: (segmentation logits, depth, flow, displacement from the present).
+
+        ``displacement`` [*, 2, H, W] is the previous frame's (zeros before the first): the steps' flows
+        compose into one field per horizon and the present is sampled once from it, since repeated
+        bilinear resampling would blur thin lane markings away within a few steps.
+        """
+        flow = (flow + anchor["observed_flow"]) * anchor["keep"]  # the pinned class neither moves nor flows
+        present = anchor["present"]
+        if self.warp:
+            displacement = flow + backward_warp(displacement, flow)
+            present = backward_warp(present, displacement)
+        k = present.shape[-3] - 1
+        depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
+        return present[..., :k, :, :] + seg_correction, depth, flow, displacement
+
+    def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts)."""
+        return self.anchored_step(anchor, *self.corrections(g), displacement)
+
+    def forward(self, g: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        anchor = self.anchor(pixels)
+        corrections = self.corrections(g)  # all N_f frames in one decoder call
+        displacement = torch.zeros_like(anchor["observed_flow"])
+        outputs = []
+        for i in range(g.shape[-4]):
+            *frame, displacement = self.anchored_step(anchor, *(c[..., i, :, :, :] for c in corrections), displacement)
+            outputs.append(frame)
+        return tuple(torch.stack(frames, dim=-4) for frames in zip(*outputs))
