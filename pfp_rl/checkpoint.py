@@ -276,3 +276,15 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
                                   f"config?): {error}") from error
     model.freeze_perception()
 
+
+def export_weights(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+    """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
+    for shipping: ``python -c "from pfp_rl.checkpoint import export_weights; export_weights(A, B)"``."""
+    payload = load_checkpoint(source, map_location="cpu")
+    model = load_model(source)
+    extra = {k: v for k, v in payload["extra"].items() if k == "perception_frozen"}
+    path = save_checkpoint(target, model=model, step=payload["step"], rng=False,
+                           extra={**extra, "exported_from": str(source)})
+    path.chmod(0o644)
+    return path
+

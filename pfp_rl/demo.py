@@ -49,7 +49,7 @@ class DemoSize:
 DEMO_SIZES = {
     "full": DemoSize(preset="cpu", episodes={"intersection": 20, "roundabout": 20},
                      test_episodes={"intersection": 4, "roundabout": 4}, steps=600, batch_size=4,
-                     pretrain_steps=1000, train_minutes=6.0, eval_sequences=32, pictures=3),
+                     pretrain_steps=800, train_minutes=5.0, eval_sequences=32, pictures=3),
     "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
                       test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
                       train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0),

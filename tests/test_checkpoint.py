@@ -122,3 +122,18 @@ def test_checkpoint_is_readable_like_any_file_it_replaces(tmp_path, debug_model)
     finally:
         os.umask(mask)
     assert stat.S_IMODE(path.stat().st_mode) == 0o644
+
+
+def test_exported_weights_load_like_the_checkpoint_without_optimiser(tmp_path):
+    from pfp_rl.checkpoint import export_weights
+    from pfp_rl.distributed import weights_digest
+
+    model = build_model("debug")
+    model.freeze_perception()
+    source = save_checkpoint(tmp_path / "run.pt", model=model, optimizer=torch.optim.Adam(model.parameters()), step=7,
+                             extra={"perception_frozen": True})
+    target = export_weights(source, tmp_path / "shipped.pt")
+    payload = load_checkpoint(target)
+    assert payload["optimizer"] is None and payload["rng"] is None and payload["step"] == 7
+    assert payload["extra"]["perception_frozen"] and target.stat().st_size < source.stat().st_size
+    assert weights_digest(load_model(target)) == weights_digest(load_model(source))

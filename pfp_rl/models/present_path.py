@@ -8,9 +8,15 @@ the present frame instead:
 - the present frame's segmentation logits and depth come from the pre-trained single-frame heads
   (:class:`~pfp_rl.models.perception.SingleFrameHeads`) on its semantic features (the branch's output,
   or the finer output of an earlier stage, ``present_stage``);
-- with ``warp=True`` they are pushed, step by step, along the flow that the flow decoder predicts for
-  each future frame (:func:`backward_warp`), so the scene scrolls and cars move;
+- with ``warp=True`` they are pushed along the flow predicted for each future frame
+  (:func:`backward_warp`), so the scene scrolls and cars move. That flow is the flow decoder's output,
+  plus optionally the ego's rigid motion (``rigid_flow``) and the flow observed between the last two
+  frames by a pre-trained flow estimator (``present_flow``: training then starts at constant motion);
 - the paper's decoders on g add a correction: to the logits, and to the log-depth.
+
+:meth:`PresentAnchoredDecoders.anchor` computes what the frames are anchored on once, and
+:meth:`~PresentAnchoredDecoders.step` decodes one future frame from it: the model's forward and the
+imagined rollouts of :class:`~pfp_rl.envs.world_model.PFPWorldModelEnv` run the same code.
 
 The correction heads and (with ``warp``) the flow head start at zero, so at step 0 every future frame
 is exactly the present frame's own prediction: training starts at Repeat frame (of the perception's
