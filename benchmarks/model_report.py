@@ -36,11 +36,15 @@ from pfp_rl.study import AMBIGUOUS_SCENARIOS, default_checkpoint, entropy_record
 from pfp_rl.train import sample_diversity  # noqa: E402
 
 ROWS = {"repeat_frame": "Repeat frame", "constant_motion": "Constant motion", "sample": "Ours (sample)"}
-HORIZONS = (1, 2, 5, 10)
+
+
+def horizons_of(future_frames: int) -> tuple[int, ...]:
+    """The horizons shown: the first two frames, the middle and the last (1, 2, 5, 10 for N_f = 10)."""
+    return tuple(sorted({h for h in (1, 2, future_frames // 2, future_frames) if 1 <= h <= future_frames}))
 
 
 @torch.no_grad()
-def per_class_iou(model, batches, horizons=HORIZONS) -> dict[str, dict[int, list[float]]]:
+def per_class_iou(model, batches, horizons: tuple[int, ...]) -> dict[str, dict[int, list[float]]]:
     """Per-class IoU of one present-distribution sample and of Repeat frame at the given horizons."""
     t, n_f, k = model.config.data.present_index, model.config.data.future_frames, model.config.data.num_classes
     present = model.with_latent_source("present").eval()
@@ -62,25 +66,25 @@ def _f(value: float, spec: str = ".3f") -> str:
     return "–" if value != value else format(value, spec)  # NaN -> dash
 
 
-def scenario_section(name: str, report: dict, classes: dict, diversity: dict) -> list[str]:
+def scenario_section(name: str, report: dict, classes: dict, diversity: dict, horizons: tuple[int, ...]) -> list[str]:
     p, rate = report["perception"], report["frame_rate"]
     best = next(m for m in report["methods"] if m.startswith("best_of_"))
     rows = {**ROWS, best: f"Ours (best of {report['num_samples']})"}
     lines = [f"### {name} ({report['sequences']} windows)", "",
              "| method | M_perception vs Repeat | vs constant motion | " + " | ".join(
-                 f"seg / depth / flow +{h / rate:.1f} s" for h in HORIZONS) + " |",
-             "|---|---:|---:|" + "---|" * len(HORIZONS)]
+                 f"seg / depth / flow +{h / rate:.1f} s" for h in horizons) + " |",
+             "|---|---:|---:|" + "---|" * len(horizons)]
     for method, label in rows.items():
         s = p[method]
         cells = [f"{_f(s['segmentation'][h - 1])} / {_f(s['depth'][h - 1])} / {_f(s['flow'][h - 1], '.2f')}"
-                 for h in HORIZONS]
+                 for h in horizons]
         lines.append(f"| {label} | {_f(s['mean']['m_perception'], '+.1f')}% | "
                      f"{_f(s['mean'].get('m_perception_vs_constant_motion', float('nan')), '+.1f')}% | "
                      + " | ".join(cells) + " |")
     lines += ["", "Per-class IoU, one sample / Repeat frame:", "",
-              "| class | " + " | ".join(f"+{h / rate:.1f} s" for h in HORIZONS) + " |", "|---|" + "---:|" * len(HORIZONS)]
+              "| class | " + " | ".join(f"+{h / rate:.1f} s" for h in horizons) + " |", "|---|" + "---:|" * len(horizons)]
     for c, cls in enumerate(CLASSES):
-        cells = [f"{_f(classes['sample'][h][c])} / {_f(classes['repeat_frame'][h][c])}" for h in HORIZONS]
+        cells = [f"{_f(classes['sample'][h][c])} / {_f(classes['repeat_frame'][h][c])}" for h in horizons]
         if all(cell == "– / –" for cell in cells):
             continue
         lines.append(f"| {cls} | " + " | ".join(cells) + " |")
@@ -101,6 +105,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = load_model(args.checkpoint)
+    horizons = horizons_of(model.config.data.future_frames)
     lines = [f"# The shipped model on held-out data: `{args.checkpoint}`", "",
              f"Written by `python benchmarks/model_report.py --data {' '.join(args.data)} --sequences "
              f"{args.sequences} --out {args.out}`. Cells: segmentation mIoU (↑) / depth SILog (↓) / flow EPE px (↓).", ""]
@@ -113,7 +118,8 @@ def main() -> int:
         report = evaluate(model, batches, num_samples=4)
         diversity = {k: sum(sample_diversity(model, b)[k] * b.shape[0] for b in batches) / report["sequences"]
                      for k in ("sample_diversity", "present_entropy")}
-        lines += scenario_section(f"{scenario} (`{folder}`)", report, per_class_iou(model, batches), diversity)
+        lines += scenario_section(f"{scenario} (`{folder}`)", report, per_class_iou(model, batches, horizons),
+                                  diversity, horizons)
         summary[scenario] = {"report": report, "diversity": diversity}
     records = entropy_records(model, windows)
     straight = [r["entropy"] for r in records if r["scenario"] == "highway" and r["straight"]]
