@@ -10,7 +10,7 @@
     OUT/demo_summary.json                           the stage times and where everything is
 
 Datasets and a finished run already in ``OUT`` are reused, so a second call only redoes what is
-missing. The default size fits in about 10 minutes on 2 CPU cores; ``quick=True`` is a one-minute
+missing. The default size takes about 6-7 minutes on 2 CPU cores; ``quick=True`` is a one-minute
 smoke run on the debug preset.
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """``pfp-rl demo``: collect expert data, train the cpu preset briefly, evaluate, draw sampled futures.
 
-Takes about 10 minutes on 2 CPU cores and ends by printing where the data, checkpoint, tables and
+Takes about 8 minutes on 2 CPU cores (6-7 after the install) and ends by printing where the data, checkpoint, tables and
 pictures are. ``--quick`` is a one-minute smoke run on the debug preset.
 """
 from __future__ import annotations
