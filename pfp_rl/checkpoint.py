@@ -240,9 +240,18 @@ PERCEPTION_CHECKPOINT = "perception.pt"
 """Written by :func:`pfp_rl.train.train` in ``RUN/checkpoints/`` right after perception pre-training."""
 
 
+def save_perception(path: str | os.PathLike, model: PFPModel, *, pretrain_steps: int) -> Path:
+    """Write ``model`` right after perception pre-training, for :func:`load_perception` to start other runs from."""
+    return save_checkpoint(path, model=model, step=0, extra={"perception_frozen": True, "pretrain_steps": pretrain_steps})
+
+
+_PRETRAINED_WITH = {"present heads": "decoder.present_path", "flow estimator": "decoder.present_flow=True"}
+
+
 def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
-    """Copy a pre-trained, frozen perception (semantic branch, and the present heads if ``model`` has them)
-    from the checkpoint at ``path`` into ``model``, and freeze it there.
+    """Copy a pre-trained, frozen perception (:meth:`PFPModel.pretrained_parts`: the semantic branch, and the
+    present heads and flow estimator if ``model`` has them) from the checkpoint at ``path`` into ``model``,
+    and freeze it there.
 
     The paper's perception encoders are pre-trained once and frozen; so can ours be, for every variant
     of a study or an A/B run. Any checkpoint of a run that pre-trained perception will do, e.g.
@@ -251,28 +260,18 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
     Raises:
         CheckpointError: the checkpoint holds no pre-trained perception, or one that does not fit.
     """
-    payload = load_checkpoint(path, map_location="cpu")
-    if not payload["extra"].get("perception_frozen"):
+    if not load_checkpoint(path, map_location="cpu")["extra"].get("perception_frozen"):
         raise CheckpointError(f"{path} holds no pre-trained perception (its run did not pre-train one); use the "
                               f"{PERCEPTION_CHECKPOINT} or a checkpoint of a run with train.pretrain_steps > 0.")
-    source = build_model(checkpoint_config(payload, source=str(path)))
-    load_state(source, payload["model"], source=str(path))
-    pairs = [("semantic branch", source.parts["perception"].semantic, model.parts["perception"].semantic)]
-    if "present_heads" in model.parts:
-        if "present_heads" not in source.parts:
-            raise CheckpointError(f"{path} has no present-frame heads (decoder.present_path='none'), which this model's "
-                                  f"present path reads; pre-train perception with the same decoder.present_path.")
-        pairs.append(("present heads", source.parts["present_heads"], model.parts["present_heads"]))
-    if "present_flow" in model.parts:
-        if "present_flow" not in source.parts:
-            raise CheckpointError(f"{path} has no pre-trained flow estimator (decoder.present_flow=False), which "
-                                  f"this model reads; pre-train perception with decoder.present_flow=True.")
-        pairs.append(("flow estimator", source.parts["present_flow"], model.parts["present_flow"]))
-    for name, src, dst in pairs:
+    source = load_model(path).pretrained_parts()
+    for name, part in model.pretrained_parts().items():
+        if name not in source:
+            raise CheckpointError(f"{path} has no pre-trained {name}, which this model reads; pre-train perception "
+                                  f"with the same {_PRETRAINED_WITH[name]}.")
         try:
-            dst.load_state_dict(src.state_dict())
+            part.load_state_dict(source[name].state_dict())
         except RuntimeError as error:
-            raise CheckpointError(f"The {name} in {path} do not fit this model (another perception or decoder "
+            raise CheckpointError(f"The {name} in {path} does not fit this model (another perception or decoder "
                                   f"config?): {error}") from error
     model.freeze_perception()
 

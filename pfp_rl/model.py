@@ -39,6 +39,7 @@ from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
 from pfp_rl.models.dynamics import Dynamics
 from pfp_rl.models.flow_estimator import FlowEstimator
 from pfp_rl.models.future import FuturePredictor
+from pfp_rl.models.layers import Freezable
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
 from pfp_rl.models.rigid_flow import RigidFlowHead
@@ -190,14 +191,21 @@ class PFPModel(TensorDictSequential):
         return next((m.module for m in self.module if isinstance(getattr(m, "module", None), PresentAnchoredDecoders)),
                     None)
 
+    def pretrained_parts(self) -> dict[str, nn.Module]:
+        """What perception pre-training trains and then freezes, by name: the semantic branch and, with a
+        present path, its heads (and with ``decoder.present_flow`` the flow estimator)."""
+        parts = {"semantic branch": self._parts["perception"].semantic}
+        for name, key in (("present heads", "present_heads"), ("flow estimator", "present_flow")):
+            if key in self._parts:
+                parts[name] = self._parts[key]
+        return parts
+
     def freeze_perception(self) -> None:
-        """Freeze the pre-trained perception: the semantic branch and, with a present path, its heads (and
-        with ``decoder.present_flow`` the flow estimator)."""
+        """Freeze the :meth:`pretrained_parts`."""
         self._parts["perception"].freeze_semantic()
-        if "present_heads" in self._parts:
-            self._parts["present_heads"].freeze()
-        if "present_flow" in self._parts:  # pre-trained on frame pairs with the perception
-            self._parts["present_flow"].freeze()
+        for part in self.pretrained_parts().values():
+            if isinstance(part, Freezable):
+                part.freeze()
 
     def with_latent_source(self, source: LatentSource) -> PFPModel:
         """A view of this model, sharing every weight, that draws the latent from ``source``.

@@ -260,7 +260,7 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     each variant then starts from it (:func:`pfp_rl.checkpoint.load_perception`). Resumable: an
     existing file is reused.
     """
-    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, save_checkpoint
+    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, save_perception
     from pfp_rl.model import build_model
     from pfp_rl.pretrain import pretrain_perception
     from pfp_rl.sources import MixedSequenceSource, open_datasets
@@ -274,11 +274,9 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     datasets = open_datasets([data_root / "train" / s for s in STUDY_SCENARIOS], config)
     source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length,
                                  batch_size=config.train.batch_size, present_index=config.data.present_index)
-    losses = pretrain_perception(model, source, steps=config.train.pretrain_steps, lr=config.train.lr,
-                                 grad_clip=config.train.grad_clip)
-    save_checkpoint(path, model=model, step=0, config=config,
-                    extra={"perception_frozen": True, "pretrain_steps": config.train.pretrain_steps, **losses})
-    return path
+    pretrain_perception(model, source, steps=config.train.pretrain_steps, lr=config.train.lr,
+                        grad_clip=config.train.grad_clip)
+    return save_perception(path, model, pretrain_steps=config.train.pretrain_steps)
 
 
 def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,

@@ -40,6 +40,7 @@ from pfp_rl.checkpoint import (
     load_perception,
     load_state,
     save_checkpoint,
+    save_perception,
     set_rng_state,
 )
 from pfp_rl.compile import compile_model
@@ -303,13 +304,12 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
         if info.distributed:
             import torch.distributed as dist
 
-            for part in ("perception", "present_heads"):
-                for tensor in (model.parts[part].state_dict().values() if part in model.parts else ()):
+            for part in model.pretrained_parts().values():
+                for tensor in part.state_dict().values():
                     dist.broadcast(tensor, src=0)
         frozen = True
         if main:
-            save_checkpoint(ckpt_path.with_name(PERCEPTION_CHECKPOINT), model=model, optimizer=None, step=0,
-                            config=config, extra={"perception_frozen": True, "pretrain_steps": tc.pretrain_steps})
+            save_perception(ckpt_path.with_name(PERCEPTION_CHECKPOINT), model, pretrain_steps=tc.pretrain_steps)
 
     if compile:
         compile_model(model)

@@ -199,3 +199,11 @@ def test_two_ranks_under_torchrun_end_with_identical_weights(tmp_path):
     assert summary["step"] == 3
     assert len(summary["rank_digests"]) == 2 and len(set(summary["rank_digests"])) == 1
     assert load_checkpoint(tmp_path / "run" / "checkpoints" / "latest.pt")["extra"]["world_size"] == 2
+
+
+def test_perception_from_a_run_without_the_flow_estimator_names_the_missing_part(tmp_path):
+    cfg = _config(pretrain_steps=1, steps=1).replace(decoder={"present_path": "warp"})
+    first = _train(cfg, tmp_path / "first")
+    with pytest.raises(CheckpointError, match="has no pre-trained flow estimator.*decoder.present_flow=True"):
+        _train(cfg.replace(decoder={"present_flow": True}), tmp_path / "second",
+               perception_from=Path(first.checkpoint).with_name(PERCEPTION_CHECKPOINT))
