@@ -34,21 +34,20 @@ from pfp_rl import keys
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
-from pfp_rl.envs.scenarios import get_scenario, make_gym_env
+from pfp_rl.envs.scenarios import get_scenario, make_gym_env, time_limit_frames
 from pfp_rl.sampling import SequenceSampler, SequenceWindowSampler, balancing_weights
 
 MANIFEST = "manifest.json"
 STORAGE = "storage"
 FORMAT_VERSION = 1
-MAX_EPISODE_SECONDS = 60.0
-"""Cap on episode length for scenarios without a time limit (merge ends when the ego passes)."""
 
 
 def _episode_limit(scenario: str, frame_rate: int, duration: float | None) -> int:
     if duration is None:
         env = make_gym_env(scenario, frame_rate=frame_rate)
-        duration = env.unwrapped.config.get("duration") or MAX_EPISODE_SECONDS
+        limit = time_limit_frames(env, frame_rate)
         env.close()
+        return limit
     return int(math.ceil(duration * frame_rate))
 
 

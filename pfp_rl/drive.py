@@ -114,7 +114,7 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
     session = env.base_env.session
     reward = SceneReward.from_bev_spec(session.spec) if model is not None else None
     actor = make_policy(policy, model, env, planner=planner, reward=reward, **planner_kwargs)
-    limit = int(round(session.env.unwrapped.config["duration"] * session.frame_rate))
+    limit = session.frame_limit
     steps_cap = min(limit, max_steps) if max_steps else limit
     results = []
     for k in range(episodes):

@@ -22,6 +22,13 @@ highway-env's ``ContinuousAction`` maps an action a in [-1, 1] linearly onto a r
   ahead, ``a = speed_gain * (v_hat + lookahead * vdot_hat - v)`` with v the env's ``"speed"`` (v_hat
   if absent); ``"predicted"``: ``a = vdot_hat * frame_rate``.
 
+  The P-controller's constants are derived, not tuned (:func:`p_control_constants`): the head is
+  trained to extrapolate ``v_hat + i * vdot_hat`` over the control horizon ``i < N_c``, so it looks
+  ``h = N_c - 1`` frames ahead and reaches that speed in those ``h`` frames: ``lookahead = h``,
+  ``speed_gain = frame_rate / h`` (1/s). Then ``a = vdot_hat * frame_rate + (v_hat - v) * frame_rate / h``:
+  the head's own acceleration plus a correction of its speed error over h frames (0.8 s at 5 Hz, N_c = 5).
+  Both ranges and the frame rate are read off the env (:func:`action_ranges`).
+
 Examples:
     >>> from torchrl.envs import InitTracker, TransformedEnv
     >>> from pfp_rl.envs.highway import make_highway_env
@@ -77,6 +84,19 @@ def action_ranges(env: EnvBase) -> dict[str, tuple[float, float] | int]:
             out[name] = tuple(float(v) for v in getattr(action_type, name))
     out["frame_rate"] = int(session.frame_rate)
     return out
+
+
+def p_control_constants(control_horizon: int, frame_rate: float) -> dict[str, float]:
+    """``speed_gain`` (1/s) and ``lookahead`` (frames) of the P-controller (see the module docstring).
+
+    Examples:
+        >>> p_control_constants(5, 5)
+        {'speed_gain': 1.25, 'lookahead': 4.0}
+    """
+    if control_horizon < 1 or frame_rate <= 0:
+        raise ValueError(f"control_horizon must be >= 1 and frame_rate > 0, got {control_horizon} and {frame_rate}.")
+    ahead = float(max(control_horizon - 1, 1))
+    return {"speed_gain": frame_rate / ahead, "lookahead": ahead}
 
 
 def _inverse_lmap(value: torch.Tensor, bounds: tuple[float, float]) -> torch.Tensor:
@@ -174,19 +194,23 @@ class ImitationPolicy(_HistoryPolicy):
             head run (no future rollout).
         mode, speed_gain, lookahead, frame_rate, acceleration_range, steering_range: the control ->
             action mapping of :func:`controls_to_action`; :meth:`for_env` reads the ranges and the frame
-            rate from a highway env.
+            rate from a highway env. ``speed_gain`` and ``lookahead`` default to
+            :func:`p_control_constants` of the model's control horizon and ``frame_rate``.
 
     Reads ``"pixels"`` [*, 3, H, W], ``"command"`` [*], ``"is_init"`` and (if present) ``"speed"``
     [*, 1]; writes ``"action"`` [*, 2] and the ``("control", ...)`` outputs [*, 1].
     """
 
-    def __init__(self, model: PFPModel, *, mode: AccelerationMode = "p_control", speed_gain: float = 1.0,
-                 lookahead: float = 1.0, frame_rate: float = 5.0,
+    def __init__(self, model: PFPModel, *, mode: AccelerationMode = "p_control", speed_gain: float | None = None,
+                 lookahead: float | None = None, frame_rate: float = 5.0,
                  acceleration_range: tuple[float, float] = ACCELERATION_RANGE,
                  steering_range: tuple[float, float] = STEERING_RANGE) -> None:
         super().__init__(model)
         if mode not in ("p_control", "predicted"):
             raise ValueError(f"Unknown acceleration mode {mode!r}; expected 'p_control' or 'predicted'.")
+        derived = p_control_constants(model.config.data.control_horizon, frame_rate)
+        speed_gain = derived["speed_gain"] if speed_gain is None else speed_gain
+        lookahead = derived["lookahead"] if lookahead is None else lookahead
         self.mapping = dict(mode=mode, speed_gain=speed_gain, lookahead=lookahead, frame_rate=frame_rate,
                             acceleration_range=tuple(acceleration_range), steering_range=tuple(steering_range))
         self.in_keys = [keys.PIXELS, keys.COMMAND, IS_INIT, keys.SPEED]
@@ -282,4 +306,4 @@ class PlanningPolicy(_HistoryPolicy):
 
 
 __all__ = ["ACCELERATION_RANGE", "STEERING_RANGE", "FrameHistory", "ImitationPolicy", "PlanningPolicy",
-           "action_ranges", "controls_to_action", "with_init_tracker"]
+           "action_ranges", "controls_to_action", "p_control_constants", "with_init_tracker"]

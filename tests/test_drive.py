@@ -11,6 +11,7 @@ import torch
 
 from pfp_rl.checkpoint import save_checkpoint
 from pfp_rl.config import PFPConfig
+from pfp_rl.envs.scenarios import SCENARIOS
 from pfp_rl.drive import drive, format_table, imagine_along, summarize, write_results
 from pfp_rl.model import build_model
 
@@ -42,6 +43,15 @@ def test_imitation_with_a_checkpoint_writes_a_video(checkpoint, tmp_path):
                     video_dir=tmp_path)
     assert results[0].steps == 3 and results[0].decision_ms > 0
     assert (tmp_path / "imitation_highway_ep0.gif").stat().st_size > 0
+
+
+@pytest.mark.parametrize("scenario", list(SCENARIOS))
+def test_drive_runs_on_every_scenario_it_offers(scenario, checkpoint):
+    # merge-v0 has no "duration" in its config: the time limit falls back to MAX_EPISODE_SECONDS
+    for policy in ("expert", "imitation"):
+        results = drive(policy, checkpoint=None if policy == "expert" else checkpoint, scenario=scenario,
+                        episodes=1, max_steps=3, image_size=CFG.data.image_size)
+        assert results[0].scenario == scenario and results[0].steps == 3, (policy, results)
 
 
 def test_policies_that_need_a_model_say_so():

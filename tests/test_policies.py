@@ -19,6 +19,7 @@ from pfp_rl.policies import (
     PlanningPolicy,
     action_ranges,
     controls_to_action,
+    p_control_constants,
     with_init_tracker,
 )
 
@@ -52,6 +53,21 @@ def test_controls_to_action_by_hand():
     torch.testing.assert_close(action[..., :1], torch.tensor([[-1.0]]))
     with pytest.raises(ValueError, match="acceleration mode"):
         controls_to_action(one(0.0), one(0.0), one(0.0), mode="bang_bang")
+
+
+def test_p_controller_constants_follow_the_control_horizon_and_frame_rate(model):
+    # N_c = 5 at 5 Hz: look 4 frames ahead, close the speed error in those 4 frames (0.8 s)
+    assert p_control_constants(5, 5) == {"speed_gain": 1.25, "lookahead": 4.0}
+    assert p_control_constants(1, 10) == {"speed_gain": 10.0, "lookahead": 1.0}
+    one = lambda x: torch.tensor([[x]])  # noqa: E731
+    # by hand: a = 0.2 m/s per frame * 5 Hz + (10 - 9) m/s * 5 Hz / 4 = 2.25 m/s^2, 0.45 of the 5 m/s^2 range
+    action = controls_to_action(one(10.0), one(0.2), one(0.0), current_speed=one(9.0), **p_control_constants(5, 5))
+    torch.testing.assert_close(action, torch.tensor([[0.45, 0.0]]))
+    policy = ImitationPolicy.for_env(model, _env())
+    expected = p_control_constants(CFG.data.control_horizon, 5)
+    assert {k: policy.mapping[k] for k in expected} == expected
+    with pytest.raises(ValueError, match="control_horizon"):
+        p_control_constants(0, 5)
 
 
 def test_action_ranges_come_from_the_highway_env():

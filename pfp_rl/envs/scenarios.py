@@ -6,6 +6,7 @@ labels and controls. No torch here.
 """
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass, field
 
@@ -62,6 +63,8 @@ SCENARIOS: dict[str, Scenario] = {
     "intersection": Scenario("intersection-v2", "intersection", 0.75, (STRAIGHT, LEFT, RIGHT)),
     "roundabout": Scenario("pfp_rl/roundabout-v1", "roundabout", 0.75, (0, 1, 2, 3)),
 }
+MAX_EPISODE_SECONDS = 60.0
+"""Time limit of scenarios that have none of their own (merge ends when the ego passes the ramp)."""
 # How often (per frame) the highway navigator asks for a lane change: ~ every 2 s at 5 Hz.
 LANE_CHANGE_PROBABILITY = 0.1
 
@@ -104,6 +107,11 @@ def make_gym_env(scenario: str, *, frame_rate: int = 5, simulation_frequency: in
         env = gym.make(spec.env_id, config=config)
     _skip_observation(env.unwrapped)
     return env
+
+
+def time_limit_frames(env: gym.Env, frame_rate: int) -> int:
+    """An episode's time limit in frames: the env's ``duration`` (s), or :data:`MAX_EPISODE_SECONDS`."""
+    return int(math.ceil((env.unwrapped.config.get("duration") or MAX_EPISODE_SECONDS) * frame_rate))
 
 
 class _NoObservation:
@@ -156,6 +164,11 @@ class DrivingSession:
         self.env = make_gym_env(scenario, frame_rate=frame_rate, simulation_frequency=simulation_frequency,
                                 duration=duration)
         self.rng = np.random.default_rng(0)
+
+    @property
+    def frame_limit(self) -> int:
+        """The episode's time limit in frames (:func:`time_limit_frames`)."""
+        return time_limit_frames(self.env, self.frame_rate)
 
     @property
     def ego(self):
@@ -233,4 +246,4 @@ class DrivingSession:
         }
 
 
-__all__ = ["COMMANDS", "SCENARIOS", "Scenario", "DrivingSession", "get_scenario", "make_gym_env"]
+__all__ = ["COMMANDS", "MAX_EPISODE_SECONDS", "SCENARIOS", "Scenario", "DrivingSession", "get_scenario", "make_gym_env", "time_limit_frames"]
