@@ -31,6 +31,7 @@ from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
+from pfp_rl.dagger import DaggerSettings, frames_bound
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
@@ -68,9 +69,14 @@ def collect_episode(scenario: str, seed: int, *, image_size: tuple[int, int] = (
     return frames
 
 
-def _collect_worker(job: tuple) -> TensorDict:
-    scenario, seed, kwargs = job
-    return collect_episode(scenario, seed, **kwargs)
+def _collect_worker(job: tuple) -> list[TensorDict]:
+    """The episodes to store for one seed: the expert's episode, or a DAgger episode's take-overs."""
+    scenario, seed, kwargs, dagger = job
+    if dagger is None:
+        return [collect_episode(scenario, seed, **kwargs)]
+    from pfp_rl.dagger import collect_dagger_episode  # the policy's model, only where it drives
+
+    return collect_dagger_episode(scenario, seed, settings=dagger, **kwargs)
 
 
 def _write_manifest(path: Path, manifest: dict) -> None:
@@ -139,12 +145,15 @@ def collect_expert_data(
     duration: float | None = None,
     workers: int = 1,
     progress: bool = True,
+    dagger: DaggerSettings | None = None,
 ) -> tuple[TensorDictReplayBuffer, dict]:
     """Collect ``episodes`` expert episodes into the dataset at ``path`` (created or appended to).
 
     Episode k of this call uses seed ``seed + k`` (default: 0 for a new dataset, one past the
     largest seed already collected when appending). ``workers`` processes run episodes in
     parallel; episodes are written in seed order, so the data do not depend on ``workers``.
+    With ``dagger`` an imitation policy drives and the expert takes over now and then; each take-over
+    is one stored episode (:mod:`pfp_rl.dagger`), and the manifest records the settings.
     Returns the buffer and the manifest, as :func:`load_expert_data` does.
     """
     get_scenario(scenario)
@@ -156,14 +165,15 @@ def collect_expert_data(
     old = _check_output_path(path)
     mpp = metres_per_pixel or get_scenario(scenario).metres_per_pixel
     settings = {"scenario": scenario, "frame_rate": frame_rate, "image_size": list(image_size),
-                "metres_per_pixel": mpp}
+                "metres_per_pixel": mpp, "dagger": None if dagger is None else dagger.manifest()}
     if old is not None:
-        clash = {k: (old[k], v) for k, v in settings.items() if old[k] != v}
+        clash = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if clash:
             raise ValueError(f"Cannot append to {str(path)!r}: settings differ (existing, requested): {clash}. "
                              "Use the dataset's settings or a new output path.")
-    # Validates the frame rate against the scenario before any work starts.
+    # Validates the frame rate against the scenario (and a DAgger policy) before any work starts.
     limit = _episode_limit(scenario, frame_rate, duration)
+    per_episode = limit + 1 if dagger is None else frames_bound(dagger, limit, dagger.check(image_size))
     path.mkdir(parents=True, exist_ok=True)
     manifest = old or {
         "format_version": FORMAT_VERSION, **settings, "classes": list(CLASSES), "commands": list(COMMANDS),
@@ -175,25 +185,26 @@ def collect_expert_data(
     if repeated:
         raise ValueError(f"Seeds {repeated[:5]} are already in {str(path)!r}; pass another seed "
                          "(or none, to continue after the largest one).")
-    need = manifest["frames"] + episodes * (limit + 1)
+    need = manifest["frames"] + episodes * per_episode
     storage = _open_storage(path, max(manifest["capacity"], need), manifest["frames"])
     if manifest["frames"] and manifest["capacity"] < need:
         storage = _grow(path, storage, manifest["frames"], need)
     manifest["capacity"] = max(manifest["capacity"], need)
     kwargs = dict(image_size=tuple(image_size), metres_per_pixel=mpp, frame_rate=frame_rate, duration=duration)
-    jobs = [(scenario, s, kwargs) for s in seeds]
+    jobs = [(scenario, s, kwargs, dagger) for s in seeds]
     bar = tqdm(total=episodes, desc=f"collect {scenario}", unit="episode", disable=not progress)
     pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
     try:
         results = pool.imap(_collect_worker, jobs) if pool else map(_collect_worker, jobs)
-        for s, frames in zip(seeds, results):
-            n, t = manifest["frames"], frames.shape[0]
-            frames.set(keys.EPISODE, torch.full((t,), manifest["episodes"], dtype=torch.int64))
-            storage.set(torch.arange(n, n + t), frames)
+        for s, stored in zip(seeds, results):
+            for frames in stored:
+                n, t = manifest["frames"], frames.shape[0]
+                frames.set(keys.EPISODE, torch.full((t,), manifest["episodes"], dtype=torch.int64))
+                storage.set(torch.arange(n, n + t), frames)
+                manifest.update(episodes=manifest["episodes"] + 1, frames=n + t)
+                manifest["episode_lengths"].append(t)
             storage.dumps(path / STORAGE)
-            manifest.update(episodes=manifest["episodes"] + 1, frames=n + t)
             manifest["seeds"].append(s)
-            manifest["episode_lengths"].append(t)
             _write_manifest(path, manifest)
             bar.update(1)
     finally:

@@ -84,7 +84,7 @@ class PresentControl(nn.Module):
     perception (``config.control.detach_dynamics``).
 
     Shapes:
-        dynamics [*, S, C_d, h, w], command [*, S] or [*] -> 4 tensors [*, 1]
+        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*] -> 4 tensors [*, 1]
     """
 
     def __init__(self, head: ControlHead, *, present_index: int, detach_dynamics: bool = False) -> None:
@@ -95,7 +95,7 @@ class PresentControl(nn.Module):
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
         lead = dynamics.shape[:-4]
-        if command.shape == (*lead, dynamics.shape[-4]):
+        if command.ndim == len(lead) + 1:  # one command per frame (any number of frames): the present's
             command = command[..., self.present_index]
         z = dynamics[..., self.present_index, :, :, :]
         out = self.head(z.detach() if self.detach_dynamics else z, command)
@@ -247,6 +247,18 @@ class PFPModel(TensorDictSequential):
         for stage in self._stages()[1]:
             td = stage(td)
         return td
+
+    def control_actor(self) -> TensorDictSequential:
+        """Perception -> dynamics -> control head: the stages of this model that driving by imitation
+        runs, sharing its weights (no distributions, no future rollout).
+
+        Shapes:
+            ``"pixels"`` [*, S >= T, 3, H, W], ``"command"`` [*, S] or [*] -> the ``("control", ...)``
+            entries [*, 1]
+        """
+        stages = list(self.module)
+        control = next(m for m in stages if keys.CONTROL_SPEED in m.out_keys)
+        return TensorDictSequential(stages[0], stages[1], control)
 
     def _stages(self) -> tuple[list[nn.Module], list[nn.Module]]:
         """The model's stages before the latent sampler (the context) and from it on (the futures)."""

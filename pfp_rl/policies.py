@@ -213,6 +213,7 @@ class ImitationPolicy(_HistoryPolicy):
         lookahead = derived["lookahead"] if lookahead is None else lookahead
         self.mapping = dict(mode=mode, speed_gain=speed_gain, lookahead=lookahead, frame_rate=frame_rate,
                             acceleration_range=tuple(acceleration_range), steering_range=tuple(steering_range))
+        self.actor = model.control_actor()
         self.in_keys = [keys.PIXELS, keys.COMMAND, IS_INIT, keys.SPEED]
         self.out_keys = [keys.ACTION, keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,
                          keys.CONTROL_STEERING_RATE]
@@ -227,12 +228,10 @@ class ImitationPolicy(_HistoryPolicy):
         pixels = self._context(tensordict)
         if keys.COMMAND not in tensordict.keys():
             raise ValueError("ImitationPolicy needs the high-level 'command' [*] (int64, pfp_rl.envs.expert.COMMANDS).")
-        parts, t = self.model.parts, self.config.data.present_index
-        z = parts["dynamics"](parts["perception"](pixels))[..., t, :, :, :]
-        command = tensordict.get(keys.COMMAND).reshape(z.shape[:-3]).to(z.device)
-        out = parts["control"](z, command)
-        speed, accel, steer, steer_rate = (out[..., i : i + 1] for i in range(4))
-        current = tensordict.get(keys.SPEED).to(z.device) if keys.SPEED in tensordict.keys() else None
+        command = tensordict.get(keys.COMMAND).reshape(pixels.shape[:-4]).to(pixels.device)
+        out = self.actor(TensorDict({keys.PIXELS: pixels, keys.COMMAND: command}, batch_size=pixels.shape[:-4]))
+        speed, accel, steer, steer_rate = (out.get(k) for k in self.out_keys[1:])
+        current = tensordict.get(keys.SPEED).to(pixels.device) if keys.SPEED in tensordict.keys() else None
         action = controls_to_action(speed, accel, steer, current_speed=current, **self.mapping)
         device = tensordict.get(keys.PIXELS).device  # outputs go back where the env's data lives
         for key, value in zip(self.out_keys, (action, speed, accel, steer, steer_rate)):

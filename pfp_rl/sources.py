@@ -37,9 +37,12 @@ class Dataset:
     storage: object
 
 
-def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset") -> None:
-    """Raise a ValueError saying what to change when a dataset cannot train or test ``config``."""
+def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset",
+                  sequence_length: int | None = None) -> None:
+    """Raise a ValueError saying what to change when a dataset cannot train or test ``config``
+    (with windows of ``sequence_length`` frames, default ``S = T + N_f``)."""
     data = config.data
+    needed = sequence_length or data.sequence_length
     size = tuple(manifest.get("image_size", ()))
     if size != tuple(data.image_size):
         raise ValueError(
@@ -62,16 +65,18 @@ def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset
     if manifest.get("frames", 0) == 0:
         raise ValueError(f"{path} holds no frames; collect some episodes first (`pfp-rl collect`).")
     longest = max(manifest.get("episode_lengths") or [0])
-    if longest < data.sequence_length:
+    if longest < needed:
+        what = (f"S = past_frames + future_frames = {data.past_frames} + {data.future_frames} = {needed}"
+                if sequence_length is None else f"{needed}")
         raise ValueError(
             f"The longest episode in {path} has {longest} frames, but the config needs sequences of "
-            f"S = past_frames + future_frames = {data.past_frames} + {data.future_frames} = "
-            f"{data.sequence_length} frames; collect longer episodes (--duration) or shorten the horizon."
+            f"{what} frames; collect longer episodes (--duration) or shorten the horizon."
         )
 
 
-def open_datasets(paths: Paths, config: PFPConfig) -> list[Dataset]:
-    """Load and check each dataset folder (one path or several)."""
+def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | None = None) -> list[Dataset]:
+    """Load and check each dataset folder (one path or several) for windows of ``sequence_length``
+    frames (default ``S = T + N_f``)."""
     from pfp_rl.data import load_expert_data
 
     if isinstance(paths, (str, os.PathLike)):
@@ -81,7 +86,7 @@ def open_datasets(paths: Paths, config: PFPConfig) -> list[Dataset]:
     datasets = []
     for path in map(Path, paths):
         buffer, manifest = load_expert_data(path)
-        check_dataset(manifest, config, path=str(path))
+        check_dataset(manifest, config, path=str(path), sequence_length=sequence_length)
         datasets.append(Dataset(path, manifest, buffer.storage))
     return datasets
 

@@ -1,6 +1,9 @@
 """``pfp-rl collect``: expert episodes with bird's-eye labels into a replay buffer on disk.
 
-Example: ``pfp-rl collect --scenario intersection --episodes 20 --out data/intersection``.
+Examples:
+    pfp-rl collect --scenario intersection --episodes 20 --out data/intersection
+    # DAgger: the imitation policy of CKPT drives, the expert takes over now and then (pfp_rl.dagger)
+    pfp-rl collect --scenario intersection --episodes 20 --seed 60000 --dagger CKPT --out data/dagger_intersection
 """
 from __future__ import annotations
 
@@ -34,18 +37,28 @@ def add_parser(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, help="episode time limit in s (default: scenario's)")
     p.add_argument("--workers", type=int, default=1, help="worker processes over episodes")
     p.add_argument("--seed", type=int, default=None, help="seed of the first episode (default 0, or continue)")
+    p.add_argument("--dagger", metavar="CKPT", default=None,
+                   help="DAgger: the imitation policy of this checkpoint drives and the expert takes over now "
+                        "and then; each take-over is stored (default: the expert drives throughout)")
+    p.add_argument("--policy-frames", type=int, nargs=2, default=(3, 15), metavar=("LO", "HI"),
+                   help="with --dagger: frames the policy drives before each take-over, uniform in [LO, HI]")
+    p.add_argument("--expert-frames", type=int, default=10,
+                   help="with --dagger: frames the expert drives per take-over (default 10)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from pfp_rl.dagger import DaggerSettings
     from pfp_rl.data import collect_expert_data
 
     start = time.perf_counter()
+    dagger = None if args.dagger is None else DaggerSettings(
+        args.dagger, policy_frames=tuple(args.policy_frames), expert_frames=args.expert_frames)
     _, manifest = collect_expert_data(
         args.out, args.scenario, args.episodes, seed=args.seed, image_size=args.resolution,
         metres_per_pixel=args.metres_per_pixel, frame_rate=args.frame_rate, duration=args.duration,
-        workers=args.workers, progress=not args.no_progress,
+        workers=args.workers, progress=not args.no_progress, dagger=dagger,
     )
     print(f"{args.out}: {manifest['episodes']} episodes, {manifest['frames']} frames of {manifest['scenario']} "
           f"at {manifest['frame_rate']} Hz, {manifest['image_size'][0]}x{manifest['image_size'][1]} px "

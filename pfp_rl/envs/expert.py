@@ -144,6 +144,14 @@ class ExpertVehicle(_FrameStats, IDMVehicle):
         self.route_command = c
         return True
 
+    def take_route(self, c: int) -> None:
+        """Drive the route of command ``c`` from wherever the ego is now (a hand-over mid-episode, see
+        :meth:`pfp_rl.envs.scenarios.DrivingSession.hand_over`); off the route's network it follows its lane."""
+        routes = INTERSECTION_ROUTES if self.kind == "intersection" else ROUNDABOUT_ROUTES
+        self.command = self.route_command = c
+        if c in routes:
+            self.plan_route_to(routes[c])
+
     def manoeuvre(self) -> int:
         """The manoeuvre being executed now (same indices as the commands)."""
         if self.kind != "highway":

@@ -158,7 +158,7 @@ class DrivingSession:
         self.name = scenario
         self.spec = spec
         self.frame_rate = frame_rate
-        self.expert = expert
+        self.expert = self.expert_by_default = expert
         self.fixed_command = None if command is None else command_index(command)
         self.noise_std = noise_std
         self.env = make_gym_env(scenario, frame_rate=frame_rate, simulation_frequency=simulation_frequency,
@@ -179,7 +179,9 @@ class DrivingSession:
         self.env.reset(seed=int(seed))
         u = self.env.unwrapped
         self.rng = np.random.default_rng([int(seed), 1])
-        install_ego(u, kind=self.scenario.kind, expert=self.expert)
+        self.expert = self.expert_by_default  # a hand-over lasts until the episode ends
+        self.target_speed = max(float(u.vehicle.speed), 1.0)  # the expert's cruise speed, kept across hand-overs
+        install_ego(u, kind=self.scenario.kind, expert=self.expert, target_speed=self.target_speed)
         self.bev = BEVRasteriser(u.road, self.spec, noise_std=self.noise_std, seed=int(seed))
         if self.scenario.kind != "highway":
             choice = self.fixed_command if self.fixed_command is not None else self.rng.choice(self.scenario.commands)
@@ -195,6 +197,24 @@ class DrivingSession:
         frame's record, with its refusal); False if refused."""
         self._user_command = True
         return self.ego.issue(command)
+
+    def hand_over(self, expert: bool) -> None:
+        """Give the wheel to the expert (True) or back to the policy (False) mid-episode.
+
+        The new driver takes the ego's place at its position, heading and speed, with its command;
+        the expert keeps the episode's cruise speed and drives the command's route from where the ego
+        is (DAgger's expert take-overs, :mod:`pfp_rl.dagger`). The rasteriser and the frame stats go on.
+        """
+        if bool(expert) == self.expert:
+            return
+        u = self.env.unwrapped
+        command = int(getattr(self.ego, "command", STRAIGHT))
+        install_ego(u, kind=self.scenario.kind, expert=bool(expert), target_speed=self.target_speed)
+        self.expert = bool(expert)
+        if expert and self.scenario.kind != "highway":
+            self.ego.take_route(command)
+        else:
+            self.ego.issue(command)
 
     def step(self, action: np.ndarray | None) -> tuple[dict, dict, float, bool, bool]:
         """Advance one frame.

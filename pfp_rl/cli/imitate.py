@@ -1,0 +1,65 @@
+"""``pfp-rl imitate``: fine-tune a checkpoint's control head on expert (and DAgger) data, the world model frozen.
+
+Only the control head changes (:mod:`pfp_rl.imitation`), so the world model's predictions stay exactly
+those of CKPT. One DAgger round is a ``collect --dagger`` and an ``imitate`` on everything so far:
+
+Examples:
+    pfp-rl collect --scenario intersection --episodes 20 --seed 60000 --dagger pfp_rl/assets/cpu.pt --out data/dagger1
+    pfp-rl imitate --checkpoint pfp_rl/assets/cpu.pt --data data/intersection data/dagger1 --steps 1000 --out runs/dagger1
+    pfp-rl drive --policy imitation --checkpoint runs/dagger1/checkpoints/latest.pt --scenario intersection --episodes 8
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    p = subparsers.add_parser("imitate", help="fine-tune the control head by conditional imitation (DAgger rounds)",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", default=None, help="the model to start from (default: the shipped one)")
+    p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="expert and DAgger dataset folders")
+    p.add_argument("--eval-data", nargs="+", default=None, metavar="PATH",
+                   help="held-out folders: the control loss before and after")
+    p.add_argument("--out", required=True, help="run folder: writes OUT/checkpoints/latest.pt and OUT/summary.json")
+    p.add_argument("--steps", type=int, default=1000, help="Adam steps on the control head (default 1000)")
+    p.add_argument("--batch-size", type=int, default=None, help="windows per step (default: the preset's)")
+    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from pfp_rl.checkpoint import load_checkpoint, load_model, save_checkpoint
+    from pfp_rl.cli.defaults import checkpoint_or_default
+    from pfp_rl.imitation import fit_control_head
+
+    if args.steps < 1:
+        raise ValueError(f"--steps must be >= 1, got {args.steps}.")
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {str(out)!r} is a file; pass a folder for the run.")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    checkpoint = checkpoint_or_default(args.checkpoint)
+    model = load_model(checkpoint)
+    result = fit_control_head(model, args.data, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
+                              seed=args.seed, eval_data=args.eval_data, progress=not args.no_progress)
+    path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model, step=args.steps, rng=False,
+                           extra={"perception_frozen": bool(load_checkpoint(checkpoint)["extra"].get("perception_frozen")),
+                                  "imitation_from": str(checkpoint)})
+    summary = {"checkpoint": str(path), "started_from": str(checkpoint), "data": list(args.data),
+               "steps": result.steps, "train_loss_start": result.train_loss_start,
+               "train_loss_end": result.train_loss_end, "heldout_loss_before": result.heldout_loss_before,
+               "heldout_loss_after": result.heldout_loss_after}
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    held = "" if result.heldout_loss_before is None else \
+        f"; held-out {result.heldout_loss_before:.3f} -> {result.heldout_loss_after:.3f}"
+    print(f"control loss {result.train_loss_start:.3f} -> {result.train_loss_end:.3f} over {result.steps} steps"
+          f"{held}; wrote {path}")
+    return 0
