@@ -359,12 +359,21 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         out.update(self.full_done_spec.zero(lead))
         return out
 
+    def _continue_ended(self, tensordict: TensorDictBase) -> TensorDict:
+        """The "reset" of imagined episodes that ended inside a rollout with ``break_when_any_done=False``
+        (torchrl's planners run every candidate for the full horizon): there is no context to restart
+        from, so each goes on imagining from where it ended; planners ignore rewards after a done."""
+        out = tensordict.exclude(*self.reset_keys).clone(False)
+        return out.update(self.full_done_spec.zero(tensordict.batch_size))
+
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             torch.manual_seed(seed)
 
     def reset(self, tensordict: TensorDictBase | Mapping | None = None, **kwargs) -> TensorDictBase:
         """Reset from ``tensordict`` (a context, see the module docstring) or the default context."""
+        if kwargs.get("select_reset_only") and isinstance(tensordict, TensorDictBase) and keys.HIDDEN in tensordict.keys():
+            return self._continue_ended(tensordict)  # torchrl's maybe_reset inside a rollout
         return super().reset(_as_context(tensordict), **kwargs)
 
 
