@@ -127,7 +127,7 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
         torch.nn.utils.clip_grad_norm_(head.parameters(), grad_clip)
         optimiser.step()
         history.append((step, float(loss.detach())))
-        bar.set_postfix(loss_control=f"{float(loss):.3f}")
+        bar.set_postfix(loss_control=f"{history[-1][1]:.3f}")
     bar.close()
     model.eval()
     for p, flag in trainable.items():

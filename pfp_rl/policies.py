@@ -40,7 +40,6 @@ Examples:
 """
 from __future__ import annotations
 
-import math
 from typing import Literal
 
 import torch
@@ -52,13 +51,11 @@ from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
 from torchrl.objectives.value import TDLambdaEstimator
 
 from pfp_rl import keys
+from pfp_rl.envs.expert import ACCELERATION_RANGE, STEERING_RANGE
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel
 
 IS_INIT = "is_init"
-# highway-env ContinuousAction defaults (highway_env/envs/common/action.py, checked in 1.12.1).
-ACCELERATION_RANGE: tuple[float, float] = (-5.0, 5.0)
-STEERING_RANGE: tuple[float, float] = (-math.pi / 4, math.pi / 4)
 AccelerationMode = Literal["p_control", "predicted"]
 
 
@@ -73,17 +70,9 @@ def action_ranges(env: EnvBase) -> dict[str, tuple[float, float] | int]:
     """``acceleration_range``, ``steering_range`` and ``frame_rate`` of a highway env (defaults if unknown)."""
     base = env.base_env if isinstance(env, TransformedEnv) else env
     session = getattr(base, "session", None)
-    out: dict[str, tuple[float, float] | int] = {
-        "acceleration_range": ACCELERATION_RANGE, "steering_range": STEERING_RANGE,
-    }
     if session is None:
-        return out
-    action_type = getattr(session.env.unwrapped, "action_type", None)
-    for name in ("acceleration_range", "steering_range"):
-        if action_type is not None and hasattr(action_type, name):
-            out[name] = tuple(float(v) for v in getattr(action_type, name))
-    out["frame_rate"] = int(session.frame_rate)
-    return out
+        return {"acceleration_range": ACCELERATION_RANGE, "steering_range": STEERING_RANGE}
+    return {**session.action_ranges, "frame_rate": int(session.frame_rate)}
 
 
 def p_control_constants(control_horizon: int, frame_rate: float) -> dict[str, float]:

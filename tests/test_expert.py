@@ -99,3 +99,12 @@ def test_frame_stats_average_ticks_and_zero_steering_when_slow():
 def test_normalised_action_matches_continuous_action_ranges():
     assert np.allclose(normalised_action(2.5, np.pi / 8), [0.5, 0.5])
     assert np.allclose(normalised_action(-6.0, np.pi / 3), [-1.0, 1.0]), "clipped like ContinuousAction"
+    # an asymmetric range: its ends map to -1 and 1, its middle to 0 (the inverse of highway-env's lmap)
+    assert np.allclose(normalised_action(-4.0, 0.0, acceleration_range=(-10.0, 2.0)), [0.0, 0.0])
+    assert np.allclose(normalised_action(2.0, -0.5, acceleration_range=(-10.0, 2.0), steering_range=(-0.5, 0.5)),
+                       [1.0, -1.0])
+
+
+def test_a_session_reads_its_action_ranges_from_the_env():
+    session = DrivingSession("highway", BEVSpec((16, 16), 1.0))
+    assert session.action_ranges == {"acceleration_range": (-5.0, 5.0), "steering_range": (-np.pi / 4, np.pi / 4)}

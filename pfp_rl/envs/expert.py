@@ -28,9 +28,10 @@ from highway_env.vehicle.kinematics import Vehicle
 
 COMMANDS: tuple[str, ...] = ("straight", "left", "right", "u_turn")
 STRAIGHT, LEFT, RIGHT, U_TURN = range(len(COMMANDS))
-# ContinuousAction's default ranges: how an applied control maps to the env's [-1, 1] action.
-ACCELERATION_RANGE = 5.0
-STEERING_RANGE = np.pi / 4
+# highway-env ContinuousAction's default ranges (m/s^2, rad; highway_env/envs/common/action.py, checked in
+# 1.12.1): how an applied control maps to the env's [-1, 1] action. Sessions read their env's own.
+ACCELERATION_RANGE: tuple[float, float] = (-5.0, 5.0)
+STEERING_RANGE: tuple[float, float] = (-np.pi / 4, np.pi / 4)
 MIN_STEERING_SPEED = 1.0
 # Route destinations per command, from the ego's start ("o0" at intersections, south at roundabouts).
 INTERSECTION_ROUTES = {STRAIGHT: "o2", LEFT: "o1", RIGHT: "o3"}
@@ -184,11 +185,18 @@ def install_ego(env, *, kind: str, expert: bool, target_speed: float | None = No
     return new
 
 
-def normalised_action(acceleration: float, steering: float) -> np.ndarray:
-    """Applied controls -> the [-1, 1] action ``ContinuousAction`` expects. Shape: [2] float32.
+def normalised_action(acceleration: float, steering: float, *,
+                      acceleration_range: tuple[float, float] = ACCELERATION_RANGE,
+                      steering_range: tuple[float, float] = STEERING_RANGE) -> np.ndarray:
+    """Applied controls -> the [-1, 1] action ``ContinuousAction`` expects (the inverse of its linear
+    map of [-1, 1] onto each range). Shape: [2] float32.
 
     The expert can exceed ContinuousAction's ranges (IDM brakes to 6 m/s^2, steering to pi/3):
     those values are clipped, since a policy could not send them anyway.
     """
-    a = np.clip([acceleration / ACCELERATION_RANGE, steering / STEERING_RANGE], -1.0, 1.0)
+    def inverse(value: float, bounds: tuple[float, float]) -> float:
+        lo, hi = bounds
+        return 2 * (value - lo) / (hi - lo) - 1
+
+    a = np.clip([inverse(acceleration, acceleration_range), inverse(steering, steering_range)], -1.0, 1.0)
     return a.astype(np.float32)

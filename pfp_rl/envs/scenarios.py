@@ -166,6 +166,13 @@ class DrivingSession:
         self.rng = np.random.default_rng(0)
 
     @property
+    def action_ranges(self) -> dict[str, tuple[float, float]]:
+        """``acceleration_range`` (m/s^2) and ``steering_range`` (rad) of the env's ContinuousAction."""
+        action_type = self.env.unwrapped.action_type
+        return {name: tuple(float(v) for v in getattr(action_type, name))
+                for name in ("acceleration_range", "steering_range")}
+
+    @property
     def frame_limit(self) -> int:
         """The episode's time limit in frames (:func:`time_limit_frames`)."""
         return time_limit_frames(self.env, self.frame_rate)
@@ -232,7 +239,8 @@ class DrivingSession:
         past = {
             "flow": flow, "flow_valid": valid,
             "speed": stats["speed"], "steering": stats["steering"], "acceleration": stats["acceleration"],
-            "action": normalised_action(stats["acceleration"], stats["steering"]) if self.expert else np.clip(a, -1, 1),
+            "action": normalised_action(stats["acceleration"], stats["steering"], **self.action_ranges)
+            if self.expert else np.clip(a, -1, 1),
         }
         self.frame = new
         if not (terminated or truncated or self._user_command):
