@@ -255,6 +255,9 @@ class ControlConfig:
     """Shared dense layers (the paper's first dense layers)."""
     branch: tuple[int, ...] = (128, 64, 32, 16)
     """Dense layers of each command branch, followed by a final layer to 4 outputs."""
+    pool_size: int = 1
+    """The compressed z_t is average-pooled to pool_size x pool_size and flattened (1: a global average,
+    which keeps no layout; the paper does not say how it flattens)."""
     speed_offset: float = 0.0
     """m/s added to the speed output: the expert data's mean speed (0 = the paper's raw units)."""
     speed_scale: float = 1.0
@@ -270,6 +273,8 @@ class ControlConfig:
         for name in ("speed_scale", "steering_scale"):
             _check(getattr(self, name) > 0, f"control.{name} must be > 0, got {getattr(self, name)}.")
         _positive_ints("control.conv_channels", self.conv_channels)
+        _check(isinstance(self.pool_size, int) and self.pool_size >= 1,
+               f"control.pool_size must be a positive int, got {self.pool_size!r}.")
         _positive_ints("control.trunk", self.trunk, allow_empty=True)
         _positive_ints("control.branch", self.branch, allow_empty=True)
 

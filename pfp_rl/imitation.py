@@ -52,6 +52,21 @@ class _PastFrames(torch.nn.Module):
         return pixels[..., : self.past_frames, :, :, :]
 
 
+def with_new_control_head(model: PFPModel, **control) -> PFPModel:
+    """A copy of ``model`` with a freshly initialised control head of ``config.control`` changed by
+    ``control`` (e.g. ``pool_size=4``) and every other part's weights (and freezing) as in ``model``."""
+    from pfp_rl.model import build_model
+
+    config = model.config.replace(control=control)
+    new = build_model(config, latent_source=model.latent_source)
+    for name, part in model.parts.items():
+        if name != "control":
+            new.parts[name].load_state_dict(part.state_dict())
+    if not any(p.requires_grad for p in model.parts["perception"].semantic.parameters()):
+        new.freeze_perception()
+    return new.eval()
+
+
 def imitation_loss(model: PFPModel) -> ConditionalImitationLoss:
     """The control term of ``model``'s config as a LossModule on its :meth:`~PFPModel.control_actor`."""
     cfg = model.config
@@ -139,4 +154,5 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
         heldout_loss_after=heldout_loss(model, heldout) if heldout else None, history=history)
 
 
-__all__ = ["ImitationResult", "control_windows", "fit_control_head", "heldout_loss", "imitation_loss"]
+__all__ = ["ImitationResult", "control_windows", "fit_control_head", "heldout_loss", "imitation_loss",
+           "with_new_control_head"]

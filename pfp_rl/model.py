@@ -400,7 +400,8 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
             parts["present_flow"] = FlowEstimator()
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
-                                   trunk=ctl.trunk, branch=ctl.branch, speed_offset=ctl.speed_offset,
+                                   trunk=ctl.trunk, branch=ctl.branch, pool_size=ctl.pool_size,
+                                   speed_offset=ctl.speed_offset,
                                    speed_scale=ctl.speed_scale, steering_scale=ctl.steering_scale)
     return parts
 

@@ -19,7 +19,7 @@ from pfp_rl.data import collect_expert_data, load_expert_data
 from pfp_rl.envs.bev import BEVSpec
 from pfp_rl.envs.expert import ExpertVehicle, RecordedVehicle
 from pfp_rl.envs.scenarios import DrivingSession
-from pfp_rl.imitation import fit_control_head
+from pfp_rl.imitation import fit_control_head, with_new_control_head
 from pfp_rl.model import build_model
 
 CFG = PFPConfig.preset("debug")
@@ -136,3 +136,23 @@ def test_cli_collect_dagger_then_imitate(checkpoint, tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["steps"] == 3 and load_model(summary["checkpoint"]).config == CFG
+    proc = subprocess.run([*cli, "imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
+                           "--set", "control.pool_size=2", "--out", str(tmp_path / "grid"), "--no-progress"],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert load_model(tmp_path / "grid" / "checkpoints" / "latest.pt").config.control.pool_size == 2
+    proc = subprocess.run([*cli, "imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
+                           "--set", "future.layers=1", "--out", str(tmp_path / "bad")], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert proc.returncode == 2 and "control head only" in proc.stderr
+
+
+def test_a_new_control_head_keeps_the_world_model(checkpoint):
+    model = load_model(checkpoint)
+    grid = with_new_control_head(model, pool_size=2)
+    assert grid.config.control.pool_size == 2 and grid.config.replace(control={"pool_size": 1}) == model.config
+    for name, part in model.parts.items():
+        if name != "control":
+            new = grid.parts[name].state_dict()
+            assert all(torch.equal(v, new[k]) for k, v in part.state_dict().items()), name
+    assert grid.parts["control"].trunk[0].in_features == 4 * model.parts["control"].trunk[0].in_features

@@ -132,6 +132,19 @@ def test_control_head_selects_command_branch():
         head(z, torch.tensor([0, 1]))
 
 
+def test_control_head_pool_grid_keeps_where_things_are():
+    torch.manual_seed(0)
+    z = torch.zeros(2, 8, 8, 8)
+    z[0, :, 2:6, 0:2] = 1.0  # the same blob on the left ...
+    z[1, :, 2:6, 6:8] = 1.0  # ... and on the right
+    grid = ControlHead(8, num_commands=1, conv_channels=(8,), trunk=(16,), branch=(8,), pool_size=4).eval()
+    assert grid.trunk[0].in_features == 8 * 4 * 4
+    cells = grid.encoder(z).reshape(2, 8, 4, 4).abs().sum(1)  # activity per grid cell [2, 4, 4]
+    assert cells[0, :, 0].sum() > 0 and cells[0, :, 3].sum() == 0  # left blob: left cells only
+    assert cells[1, :, 3].sum() > 0 and cells[1, :, 0].sum() == 0
+    assert ControlHead(8, num_commands=1, conv_channels=(8,), trunk=(16,), branch=(8,)).trunk[0].in_features == 8
+
+
 def test_decoders_decode_named_heads_like_forward() -> None:
     torch.manual_seed(0)
     decoders = FutureDecoders(12, num_classes=6, channels=(8, 8, 4), output_size=(32, 32)).eval()

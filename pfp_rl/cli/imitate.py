@@ -23,6 +23,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--eval-data", nargs="+", default=None, metavar="PATH",
                    help="held-out folders: the control loss before and after")
     p.add_argument("--out", required=True, help="run folder: writes OUT/checkpoints/latest.pt and OUT/summary.json")
+    p.add_argument("--set", action="append", default=[], metavar="control.FIELD=VALUE",
+                   help="a new control head with this control config change (e.g. control.pool_size=4), trained "
+                        "from scratch; only control.* fields: the world model stays CKPT's")
     p.add_argument("--steps", type=int, default=1000, help="Adam steps on the control head (default 1000)")
     p.add_argument("--batch-size", type=int, default=None, help="windows per step (default: the preset's)")
     p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
@@ -37,7 +40,8 @@ def run(args: argparse.Namespace) -> int:
 
     from pfp_rl.checkpoint import load_checkpoint, load_model, save_checkpoint
     from pfp_rl.cli.defaults import checkpoint_or_default
-    from pfp_rl.imitation import fit_control_head
+    from pfp_rl.cli.train import parse_overrides
+    from pfp_rl.imitation import fit_control_head, with_new_control_head
 
     if args.steps < 1:
         raise ValueError(f"--steps must be >= 1, got {args.steps}.")
@@ -48,6 +52,12 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     checkpoint = checkpoint_or_default(args.checkpoint)
     model = load_model(checkpoint)
+    if args.set:
+        not_control = [item for item in args.set if not item.startswith("control.")]
+        if not_control:
+            raise ValueError(f"imitate --set changes the control head only (control.FIELD=VALUE), got {not_control}.")
+        changed = parse_overrides(model.config, args.set).control
+        model = with_new_control_head(model, **{f: getattr(changed, f) for f in changed.__dataclass_fields__})
     result = fit_control_head(model, args.data, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                               seed=args.seed, eval_data=args.eval_data, progress=not args.no_progress)
     path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model, step=args.steps, rng=False,

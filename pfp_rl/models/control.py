@@ -5,8 +5,10 @@ high-level command; the branch of the given command regresses (v, v_dot, theta, 
 
 Departure from the paper: its dense stack [1024, 512, 256, 128, 64, 32, 16, 4] has no command
 input; to follow a route we split it into a shared trunk and one branch per command. The spatial
-map is average-pooled before the dense layers (the paper does not say how it flattens), which keeps
-the head's size independent of the image resolution.
+map is average-pooled to a ``pool_size`` x ``pool_size`` grid and flattened before the dense layers
+(the paper does not say how it flattens), which keeps the head's size independent of the image
+resolution. ``pool_size=1`` (a global average) forgets where in the view things are — on which side
+the lane curves, how far ahead the next car is — which is what steering and braking depend on.
 """
 from __future__ import annotations
 
@@ -35,6 +37,7 @@ class ControlHead(nn.Module):
         conv_channels: stride-2 convolutions (paper: 64, 32).
         trunk: shared dense layers.
         branch: dense layers of each command branch, before the final layer to 4 outputs.
+        pool_size: the compressed map is average-pooled to pool_size x pool_size, then flattened.
         speed_offset, speed_scale, steering_scale: the outputs are ``offset + scale * branch output``
             (speed and acceleration in speed units, steering and its rate in steering units), so the
             network works in the data's normalised units and answers in m/s and rad. Defaults: raw.
@@ -45,7 +48,8 @@ class ControlHead(nn.Module):
 
     def __init__(
         self, in_channels: int, *, num_commands: int, conv_channels: tuple[int, ...], trunk: tuple[int, ...],
-        branch: tuple[int, ...], speed_offset: float = 0.0, speed_scale: float = 1.0, steering_scale: float = 1.0,
+        branch: tuple[int, ...], pool_size: int = 1, speed_offset: float = 0.0, speed_scale: float = 1.0,
+        steering_scale: float = 1.0,
     ) -> None:
         super().__init__()
         # Not persistent: the values come from the config, and checkpoints stay as they were.
@@ -57,8 +61,8 @@ class ControlHead(nn.Module):
         for c in conv_channels:
             convs.append(ConvBnReLU(previous, c, stride=2))
             previous = c
-        self.encoder = nn.Sequential(*convs, nn.AdaptiveAvgPool2d(1), nn.Flatten())
-        self.trunk, features = _mlp(previous, trunk)
+        self.encoder = nn.Sequential(*convs, nn.AdaptiveAvgPool2d(pool_size), nn.Flatten())
+        self.trunk, features = _mlp(previous * pool_size * pool_size, trunk)
         self.num_commands = num_commands
         self.branches = nn.ModuleList()
         for _ in range(num_commands):
