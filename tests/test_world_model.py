@@ -183,7 +183,8 @@ def test_scene_reward_on_hand_made_scenes():
     assert collision.item() == pytest.approx(0.0, abs=1e-6) and off_road.item() == pytest.approx(0.0, abs=1e-6)
     assert progress.item() == pytest.approx(2.0) and r.item() == pytest.approx(2.0, abs=1e-4) and not done.item()
     r, done, collision, _, _ = reward(sure(VEHICLE), flow)
-    assert collision.item() == pytest.approx(1.0) and done.item() and r.item() == pytest.approx(-10.0, abs=1e-4)
+    # a crash: -10 of collision risk and the crash penalty, 100 by default
+    assert collision.item() == pytest.approx(1.0) and done.item() and r.item() == pytest.approx(-110.0, abs=1e-4)
     _, _, _, off_road, progress = reward(sure(OFF_ROAD))
     assert off_road.item() == pytest.approx(1.0) and progress.item() == 0.0
     # a vehicle in the ring's pixels only, the ego elsewhere: full risk; the ego alone: none
@@ -191,6 +192,18 @@ def test_scene_reward_on_hand_made_scenes():
     assert reward(logits)[2].item() == pytest.approx(0.0, abs=1e-6)
     logits[:, ring] = sure(VEHICLE)[:, ring]
     assert reward(logits)[2].item() == pytest.approx(1.0)
+
+
+def test_a_crash_costs_more_than_any_near_miss_over_the_horizon():
+    # planners drop the rewards after an imagined episode ends: crashing at step 1 must not beat driving
+    # on for N_f steps at a risk just below the threshold
+    ring = ego_ring_mask(BEVSpec(image_size=(32, 32), metres_per_pixel=1.0))
+    reward = SceneReward(ring)
+    risk = lambda p: torch.log(torch.tensor([1 - p, 1e-9, 1e-9, p, 1e-9, 1e-9]))[:, None, None].expand(6, 32, 32)  # noqa: E731
+    crash, done, *_ = reward(risk(0.9))
+    near, not_done, *_ = reward(risk(0.45))
+    assert done.item() and not not_done.item()
+    assert crash.item() < 10 * near.item()  # N_f = 10 steps of a near miss
 
 
 def test_ego_ring_surrounds_the_ego():

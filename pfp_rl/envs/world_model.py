@@ -88,8 +88,13 @@ class SceneReward(nn.Module):
       points (road, markings, off-road) move down the ego view (+row) by the ego's displacement, so
       progress = metres_per_pixel * sum_px p_static * flow_row / sum_px p_static (0 without flow);
     * ``reward = progress_weight * progress - collision_weight * collision_risk
-      - off_road_weight * off_road``;
+      - off_road_weight * off_road - crash_penalty * terminated``;
     * ``terminated`` (a predicted collision) when collision_risk > collision_threshold.
+
+    The crash penalty is there because planners ignore the rewards after an imagined episode ends
+    (torchrl's ``_mask_post_done_reward``): without it, crashing at once would cost one step of
+    collision risk and look cheaper than driving on near another car. Its default, 10 steps at full
+    collision risk, outweighs any N_f-step near miss.
 
     Args:
         ring: [H, W] bool pixels where risk is measured (:func:`ego_ring_mask`).
@@ -102,7 +107,7 @@ class SceneReward(nn.Module):
 
     def __init__(self, ring: torch.Tensor, *, metres_per_pixel: float = 1.0, progress_weight: float = 0.1,
                  collision_weight: float = 10.0, off_road_weight: float = 2.0,
-                 collision_threshold: float = 0.5) -> None:
+                 collision_threshold: float = 0.5, crash_penalty: float = 100.0) -> None:
         super().__init__()
         if ring.dtype != torch.bool or ring.ndim != 2 or not ring.any():
             raise ValueError(f"ring must be a non-empty [H, W] bool mask, got {ring.dtype} of shape {tuple(ring.shape)}.")
@@ -111,6 +116,7 @@ class SceneReward(nn.Module):
         self.metres_per_pixel = metres_per_pixel
         self.progress_weight, self.collision_weight = progress_weight, collision_weight
         self.off_road_weight, self.collision_threshold = off_road_weight, collision_threshold
+        self.crash_penalty = crash_penalty
 
     @classmethod
     def from_bev_spec(cls, spec: BEVSpec, **kwargs) -> SceneReward:
@@ -134,9 +140,10 @@ class SceneReward(nn.Module):
             static = 1.0 - probs[..., VEHICLE, :, :] - probs[..., EGO, :, :] - probs[..., OBSTACLE, :, :]
             moved = (static * flow[..., 1, :, :]).sum((-1, -2)) / static.sum((-1, -2)).clamp_min(1e-6)
             progress = self.metres_per_pixel * moved.unsqueeze(-1)
+        crashed = collision > self.collision_threshold
         reward = (self.progress_weight * progress - self.collision_weight * collision
-                  - self.off_road_weight * off_road)
-        return reward, collision > self.collision_threshold, collision, off_road, progress
+                  - self.off_road_weight * off_road - self.crash_penalty * crashed.to(collision.dtype))
+        return reward, crashed, collision, off_road, progress
 
 
 class AnchoredImaginationStep(nn.Module):
