@@ -7,10 +7,11 @@ frame history is full):
 
 * ``imitation``: :class:`~pfp_rl.policies.ImitationPolicy` (perception, dynamics, control head);
 * ``planning_cem``: :class:`~pfp_rl.policies.PlanningPolicy` with its defaults (torchrl's CEMPlanner
-  over PFPWorldModelEnv), on an action-conditioned model of the same preset;
-* ``planning_cem_small``: the same with a budget sized for real time on 1 CPU core
-  (:data:`SMALL_PLANNER`: 12 candidates, top 3, 2 iterations, horizon 5, i.e. 120 imagined
-  candidate-steps per decision instead of 64 x 10 x 3 = 1920);
+  over PFPWorldModelEnv: 8 candidates, top 2, 2 iterations, horizon 4, i.e. 64 imagined
+  candidate-steps per decision, sized for real time on 1 CPU core), on an action-conditioned model of
+  the same preset;
+* ``planning_cem_large``: the same with a budget typical of torchrl's examples (:data:`LARGE_PLANNER`:
+  64 candidates, top 8, 3 iterations, horizon 10 = 1920 candidate-steps), for scale;
 * ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
 
 Reported: milliseconds per decision, the fraction of the budget used, decisions per second.
@@ -37,7 +38,7 @@ from pfp_rl.model import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 
 IS_INIT = "is_init"
-SMALL_PLANNER = dict(num_candidates=12, top_k=3, optim_steps=2, horizon=5)
+LARGE_PLANNER = dict(num_candidates=64, top_k=8, optim_steps=3, horizon=10)
 
 
 def planner_defaults() -> dict[str, Any]:
@@ -68,9 +69,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     planning_config = config.replace(future={"action_conditioning": True})
     planning_model = build_model(planning_config)
     planning = PlanningPolicy(planning_model)
-    planning_small = PlanningPolicy(planning_model, **SMALL_PLANNER)
+    planning_large = PlanningPolicy(planning_model, **LARGE_PLANNER)
     # Fill the frame histories (the first call of an episode repeats the first frame).
-    for policy in (imitation, planning, planning_small):
+    for policy in (imitation, planning, planning_large):
         first = obs.clone()
         first.set(IS_INIT, torch.ones((), dtype=torch.bool))
         policy(first)
@@ -82,14 +83,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     fns = {
         "imitation": lambda: imitation(obs.clone(False)),
         "planning_cem": lambda: planning(obs.clone(False)),
-        "planning_cem_small": lambda: planning_small(obs.clone(False)),
+        "planning_cem_large": lambda: planning_large(obs.clone(False)),
         "env_step": env_step,
     }
     timings = interleaved(fns, repeats=repeats, min_time=0.0)
     env.close() if hasattr(env, "close") else None
     results: dict[str, Any] = {
         "preset": args.preset, "scenario": args.scenario, "policy_frequency_hz": frame_rate,
-        "budget_s": budget, "planner": planner_defaults(), "small_planner": SMALL_PLANNER, "timings": timings,
+        "budget_s": budget, "planner": planner_defaults(), "large_planner": LARGE_PLANNER, "timings": timings,
         "latency_s": {name: t.median for name, t in timings.items()},
         "of_budget": {name: t.median / budget for name, t in timings.items()},
         "real_time": {name: t.median < budget for name, t in timings.items() if name != "env_step"},
@@ -97,7 +98,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = [{"candidate": name, "ms": t.median * 1e3, "iqr_ms": (t.q75 - t.q25) * 1e3,
              "of_budget": t.median / budget, "decisions/s": 1 / t.median} for name, t in timings.items()]
     print_table(f"Decision latency, preset {args.preset!r}, {args.scenario} at {frame_rate:g} Hz (budget "
-                f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}, small {SMALL_PLANNER}", rows)
+                f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}, large {LARGE_PLANNER}", rows)
     path = write_json(args.out, benchmark="decision_latency", args=args, results=results)
     print(f"\nwrote {path}")
     return results

@@ -246,15 +246,18 @@ class PlanningPolicy(_HistoryPolicy):
         model: an action-conditioned model (``FutureConfig.action_conditioning=True``).
         planner: "cem" (``CEMPlanner``) or "mppi" (``MPPIPlanner`` with a TD(lambda) advantage over a
             zero value, i.e. discounted imagined reward).
-        horizon: planning horizon in frames (default N_f, what the model was trained to predict).
-        optim_steps, num_candidates, top_k: the planner's; temperature, gamma, lmbda: MPPI's.
+        horizon: planning horizon in frames (None: N_f, what the model was trained to predict).
+        optim_steps, num_candidates, top_k: the planner's; temperature, gamma, lmbda: MPPI's. The defaults
+            (horizon 4, 8 candidates, top 2, 2 iterations: 64 imagined candidate-steps) are sized for a
+            5 Hz env on one CPU core: 153 ms per decision with the shipped planner model
+            (docs/PERFORMANCE.md, section 5); torchrl's usual 64 x 10 x 3 takes seconds.
         reward: the world model's :class:`SceneReward` (use the view's: ``SceneReward.from_bev_spec``).
 
     Reads ``"pixels"`` [*, 3, H, W] and ``"is_init"``; writes ``"action"`` [*, 2].
     """
 
-    def __init__(self, model: PFPModel, *, planner: Literal["cem", "mppi"] = "cem", horizon: int | None = None,
-                 optim_steps: int = 3, num_candidates: int = 64, top_k: int = 8, temperature: float = 1.0,
+    def __init__(self, model: PFPModel, *, planner: Literal["cem", "mppi"] = "cem", horizon: int | None = 4,
+                 optim_steps: int = 2, num_candidates: int = 8, top_k: int = 2, temperature: float = 1.0,
                  gamma: float = 0.99, lmbda: float = 0.95, latent: Literal["mean", "sample"] = "mean",
                  reward: SceneReward | None = None) -> None:
         super().__init__(model)

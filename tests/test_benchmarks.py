@@ -97,8 +97,8 @@ def test_world_model_rollout_json(quick_results):
 
 def test_decision_latency_json(quick_results):
     r = _load(quick_results, "decision_latency")
-    assert set(r["latency_s"]) == {"imitation", "planning_cem", "planning_cem_small", "env_step"}
-    assert r["small_planner"]["num_candidates"] < r["planner"]["num_candidates"]
+    assert set(r["latency_s"]) == {"imitation", "planning_cem", "planning_cem_large", "env_step"}
+    assert r["large_planner"]["num_candidates"] > r["planner"]["num_candidates"]
     assert r["budget_s"] == pytest.approx(1 / r["policy_frequency_hz"])
     assert r["planner"]["planner"] == "cem"
 
