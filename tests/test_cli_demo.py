@@ -40,6 +40,32 @@ def test_config_overrides():
         parse_overrides(cfg, ["static"])
 
 
+@pytest.mark.parametrize("text, expected", [("False", False), ("false", False), ("0", False), ("no", False),
+                                            ("True", True), ("1", True), ("on", True)])
+def test_set_parses_a_bool_field_as_a_bool(text, expected):
+    # issue 14: "--set distribution.probabilistic=False" used to keep the string "False", which is truthy
+    cfg = parse_overrides(PFPConfig.preset("debug"), [f"distribution.probabilistic={text}"])
+    assert cfg.distribution.probabilistic is expected
+
+
+@pytest.mark.parametrize("item, match", [
+    ("distribution.probabilistic=maybe", r"distribution.probabilistic='maybe': expected a bool"),
+    ("train.lr=fast", r"train.lr='fast': expected a number"),
+    ("future.layers=2.5", r"future.layers='2.5': expected an int"),
+    ("dynamics.channels=[8, x]", r"dynamics.channels='\[8, x\]': expected integers"),
+])
+def test_set_refuses_a_value_of_the_wrong_type_naming_field_value_and_type(item, match):
+    with pytest.raises(ValueError, match=match):
+        parse_overrides(PFPConfig.preset("debug"), [item])
+
+
+def test_set_parses_numbers_and_tuples_to_the_field_types():
+    cfg = parse_overrides(PFPConfig.preset("debug"), ["train.lr=3e-4", "future.layers=2", "dynamics.channels=8,16",
+                                                      "control.trunk=[32]"])
+    assert cfg.train.lr == 3e-4 and cfg.future.layers == 2 and cfg.dynamics.channels == (8, 16)
+    assert cfg.control.trunk == (32,)
+
+
 @pytest.fixture(scope="module")
 def quick_demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")

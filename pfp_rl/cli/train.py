@@ -9,16 +9,56 @@ Examples:
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
+import typing
 
 from pfp_rl.cli.errors import run_reporting_errors
 from pfp_rl.config import PRESETS, PFPConfig
 
 
+def parse_value(text: str, annotation, *, where: str):
+    """``text`` of ``--set PART.FIELD=text`` as the field's type (bool, int, float, str or a tuple of ints).
+
+    Bools take true/false, yes/no, on/off or 1/0 (any case); ints refuse fractions; tuples take a JSON list
+    or comma-separated values. Anything else raises a ValueError naming the field, the value and the type.
+    """
+    def refuse(expected: str) -> ValueError:
+        return ValueError(f"--set {where}={text!r}: expected {expected}.")
+
+    if annotation is bool:
+        value = {"true": True, "yes": True, "on": True, "1": True,
+                 "false": False, "no": False, "off": False, "0": False}.get(text.strip().lower())
+        if value is None:
+            raise refuse("a bool (true/false, yes/no, on/off, 1/0)")
+        return value
+    if annotation is int:
+        try:
+            return int(text)
+        except ValueError:
+            raise refuse("an int") from None
+    if annotation is float:
+        try:
+            return float(text)
+        except ValueError:
+            raise refuse("a number") from None
+    if annotation is str:
+        return text
+    if typing.get_origin(annotation) is tuple:
+        items = text.strip().strip("[]()")
+        try:
+            value = tuple(int(v) for v in items.replace(",", " ").split())
+        except ValueError:
+            raise refuse("integers, as [8, 16] or 8,16") from None
+        args = typing.get_args(annotation)
+        if args and args[-1] is not Ellipsis and len(value) != len(args):
+            raise refuse(f"{len(args)} integers")
+        return value
+    raise refuse(f"a value of type {annotation}")
+
+
 def parse_overrides(config: PFPConfig, items: list[str]) -> PFPConfig:
-    """Apply ``part.field=value`` overrides (values parsed as JSON, else taken as strings)."""
+    """Apply ``part.field=value`` overrides, each value parsed to the field's type (:func:`parse_value`)."""
     changes: dict[str, dict] = {}
     for item in items:
         key, sep, text = item.partition("=")
@@ -31,11 +71,8 @@ def parse_overrides(config: PFPConfig, items: list[str]) -> PFPConfig:
         if name not in config.to_dict()[part]:
             raise ValueError(f"Unknown field {name!r} of {part!r} in --set {item!r}; fields: "
                              f"{sorted(config.to_dict()[part])}.")
-        try:
-            value = json.loads(text)
-        except json.JSONDecodeError:
-            value = text
-        changes.setdefault(part, {})[name] = tuple(value) if isinstance(value, list) else value
+        annotation = typing.get_type_hints(type(getattr(config, part)))[name]
+        changes.setdefault(part, {})[name] = parse_value(text, annotation, where=key)
     return config.replace(**changes) if changes else config
 
 
