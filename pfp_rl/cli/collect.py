@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 
+from pfp_rl.cli.arguments import positive_float, positive_int
 from pfp_rl.envs.scenarios import SCENARIOS
 
 
@@ -29,20 +30,20 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("collect", help="collect expert driving episodes with labels",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", required=True, help=f"one of {', '.join(SCENARIOS)}")
-    p.add_argument("--episodes", type=int, required=True, help="episodes to collect")
+    p.add_argument("--episodes", type=positive_int, required=True, help="episodes to collect")
     p.add_argument("--out", required=True, help="dataset folder (new, empty, or an existing dataset to append to)")
     p.add_argument("--resolution", type=_image_size, default=(64, 64), help="H or HxW pixels (default 64)")
-    p.add_argument("--metres-per-pixel", type=float, default=None, help="view scale (default per scenario)")
-    p.add_argument("--frame-rate", type=int, default=5, help="frames per second (default 5, the paper's)")
-    p.add_argument("--duration", type=float, default=None, help="episode time limit in s (default: scenario's)")
-    p.add_argument("--workers", type=int, default=1, help="worker processes over episodes")
+    p.add_argument("--metres-per-pixel", type=positive_float, default=None, help="view scale (default per scenario)")
+    p.add_argument("--frame-rate", type=positive_int, default=5, help="frames per second (default 5, the paper's)")
+    p.add_argument("--duration", type=positive_float, default=None, help="episode time limit in s (default: scenario's)")
+    p.add_argument("--workers", type=positive_int, default=1, help="worker processes over episodes")
     p.add_argument("--seed", type=int, default=None, help="seed of the first episode (default 0, or continue)")
     p.add_argument("--dagger", metavar="CKPT", default=None,
                    help="DAgger: the imitation policy of this checkpoint drives and the expert takes over now "
                         "and then; each take-over is stored (default: the expert drives throughout)")
-    p.add_argument("--policy-frames", type=int, nargs=2, default=(3, 15), metavar=("LO", "HI"),
+    p.add_argument("--policy-frames", type=positive_int, nargs=2, default=(3, 15), metavar=("LO", "HI"),
                    help="with --dagger: frames the policy drives before each take-over, uniform in [LO, HI]")
-    p.add_argument("--expert-frames", type=int, default=10,
+    p.add_argument("--expert-frames", type=positive_int, default=10,
                    help="with --dagger: frames the expert drives per take-over (default 10)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)

@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import argparse
 
+from pfp_rl.cli.arguments import positive_float, positive_int
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("demo", help="end to end: collect, train, evaluate, visualize",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="pfp_demo", help="output folder (default ./pfp_demo); reused if it exists")
     p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about a minute)")
-    p.add_argument("--train-minutes", type=float, default=None, help="training time budget (default 5, quick 1)")
-    p.add_argument("--workers", type=int, default=2, help="collection worker processes (default 2)")
+    p.add_argument("--train-minutes", type=positive_float, default=None, help="training time budget (default 5, quick 1)")
+    p.add_argument("--workers", type=positive_int, default=2, help="collection worker processes (default 2)")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: robust on a shared machine; 0 = torch's default)")

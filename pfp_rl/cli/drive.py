@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 
+from pfp_rl.cli.arguments import positive_int
 from pfp_rl.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
 
@@ -20,19 +21,19 @@ def add_parser(subparsers) -> None:
     p.add_argument("--checkpoint", default=None, help="trained model for imitation and plan (default: the one shipped in pfp_rl/assets; "
                    "the action-conditioned planner model for plan)")
     p.add_argument("--scenario", default="highway", choices=tuple(SCENARIOS), help="highway-env scenario")
-    p.add_argument("--episodes", type=int, default=1, help="episodes (seed, seed + 1, ...)")
+    p.add_argument("--episodes", type=positive_int, default=1, help="episodes (seed, seed + 1, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
-    p.add_argument("--max-steps", type=int, default=None, help="cap on steps per episode (default: time limit)")
+    p.add_argument("--max-steps", type=positive_int, default=None, help="cap on steps per episode (default: time limit)")
     p.add_argument("--command", dest="high_level_command", default=None, help="fixed high-level command (straight, left, right, u_turn)")
     p.add_argument("--planner", default="cem", choices=("cem", "mppi"), help="planner of --policy plan")
-    p.add_argument("--horizon", type=int, default=4, help="planning horizon in frames (default 4)")
-    p.add_argument("--candidates", type=int, default=8, help="action sequences per planner iteration (default 8)")
-    p.add_argument("--top-k", type=int, default=2, help="elite sequences kept per iteration (default 2)")
-    p.add_argument("--optim-steps", type=int, default=2,
+    p.add_argument("--horizon", type=positive_int, default=4, help="planning horizon in frames (default 4)")
+    p.add_argument("--candidates", type=positive_int, default=8, help="action sequences per planner iteration (default 8)")
+    p.add_argument("--top-k", type=positive_int, default=2, help="elite sequences kept per iteration (default 2)")
+    p.add_argument("--optim-steps", type=positive_int, default=2,
                    help="planner iterations per decision (default 2; the defaults fit 200 ms on one CPU core)")
-    p.add_argument("--resolution", type=int, default=64, help="view size without a checkpoint (expert)")
+    p.add_argument("--resolution", type=positive_int, default=64, help="view size without a checkpoint (expert)")
     p.add_argument("--video", default=None, metavar="DIR", help="write GIFs of the first episodes here")
-    p.add_argument("--video-episodes", type=int, default=1, help="how many episodes to film")
+    p.add_argument("--video-episodes", type=positive_int, default=1, help="how many episodes to film")
     p.add_argument("--output", default=None, metavar="FILE", help="write the table (Markdown) and FILE.json")
     p.set_defaults(func=run)
 

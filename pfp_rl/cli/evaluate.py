@@ -9,6 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pfp_rl.cli.arguments import positive_int
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluation tables of a checkpoint (Markdown + JSON)",
@@ -18,9 +20,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--data", nargs="+", default=None, metavar="PATH",
                    help="held-out dataset folders (default: collect 2 held-out intersection episodes)")
     p.add_argument("--out", default=None, help="output folder (default: next to the checkpoint's run, RUN/eval)")
-    p.add_argument("--sequences", type=int, default=64, help="held-out sequences to evaluate (default 64)")
-    p.add_argument("--samples", type=int, default=4, help="latent samples per sequence, N of best-of-N and DDM")
-    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--sequences", type=positive_int, default=64, help="held-out sequences to evaluate (default 64)")
+    p.add_argument("--samples", type=positive_int, default=4, help="latent samples per sequence, N of best-of-N and DDM")
+    p.add_argument("--batch-size", type=positive_int, default=8)
     p.add_argument("--seed", type=int, default=1234, help="which windows are drawn")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
     p.set_defaults(func=run)

@@ -14,6 +14,8 @@ import argparse
 import json
 from pathlib import Path
 
+from pfp_rl.cli.arguments import positive_float, positive_int
+
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("imitate", help="fine-tune the control head by conditional imitation (DAgger rounds)",
@@ -26,9 +28,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--set", action="append", default=[], metavar="control.FIELD=VALUE",
                    help="a new control head with this control config change (e.g. control.pool_size=4), trained "
                         "from scratch; only control.* fields: the world model stays CKPT's")
-    p.add_argument("--steps", type=int, default=1000, help="Adam steps on the control head (default 1000)")
-    p.add_argument("--batch-size", type=int, default=None, help="windows per step (default: the preset's)")
-    p.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--steps", type=positive_int, default=1000, help="Adam steps on the control head (default 1000)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="windows per step (default: the preset's)")
+    p.add_argument("--lr", type=positive_float, default=1e-3, help="Adam learning rate (default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")

@@ -11,6 +11,7 @@ import argparse
 import shlex
 import sys
 
+from pfp_rl.cli.arguments import non_negative_int, positive_float, positive_int
 from pfp_rl.config import PRESETS
 
 
@@ -23,21 +24,21 @@ def add_parser(subparsers) -> None:
     p.add_argument("--report", default=None,
                    help="Markdown report, JSON beside it (default docs/RESULTS.md, --quick: OUT/RESULTS.md)")
     p.add_argument("--preset", default=None, choices=PRESETS, help="model preset (default cpu, --quick: debug)")
-    p.add_argument("--steps", type=int, default=None, help="training steps per variant (default 500)")
-    p.add_argument("--batch-size", type=int, default=None, help="sequences per step (default: the preset's)")
-    p.add_argument("--episodes", type=int, default=None, help="training episodes per scenario (default 40)")
-    p.add_argument("--test-episodes", type=int, default=None, help="test episodes per scenario (default 12)")
-    p.add_argument("--test-sequences", type=int, default=None, help="test windows per scenario (default 64)")
-    p.add_argument("--drive-episodes", type=int, default=None,
+    p.add_argument("--steps", type=positive_int, default=None, help="training steps per variant (default 500)")
+    p.add_argument("--batch-size", type=positive_int, default=None, help="sequences per step (default: the preset's)")
+    p.add_argument("--episodes", type=positive_int, default=None, help="training episodes per scenario (default 40)")
+    p.add_argument("--test-episodes", type=positive_int, default=None, help="test episodes per scenario (default 12)")
+    p.add_argument("--test-sequences", type=positive_int, default=None, help="test windows per scenario (default 64)")
+    p.add_argument("--drive-episodes", type=non_negative_int, default=None,
                    help="closed-loop episodes per scenario of the expert and the imitation policy (default 3)")
-    p.add_argument("--planner-episodes", type=int, default=None,
+    p.add_argument("--planner-episodes", type=non_negative_int, default=None,
                    help="closed-loop episodes per scenario of the planner (default 2)")
-    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--time-budget", type=positive_float, default=None, metavar="SECONDS",
                    help="stop (with checkpoints, a partial report) once this invocation has run this long")
     p.add_argument("--variants", nargs="+", default=None, metavar="NAME", help="only these variants")
     p.add_argument("--seed", type=int, default=None, help="training seed and first data seed (default 0)")
-    p.add_argument("--workers", type=int, default=None, help="collection processes (default 2)")
-    p.add_argument("--jobs", type=int, default=None,
+    p.add_argument("--workers", type=positive_int, default=None, help="collection processes (default 2)")
+    p.add_argument("--jobs", type=positive_int, default=None,
                    help="variants trained at once, one process each with --threads torch threads "
                         "(default 2, --quick: 1)")
     p.add_argument("--threads", type=int, default=None,

@@ -13,6 +13,7 @@ import os
 import sys
 import typing
 
+from pfp_rl.cli.arguments import non_negative_int, positive_float, positive_int
 from pfp_rl.cli.errors import run_reporting_errors
 from pfp_rl.config import PRESETS, PFPConfig
 
@@ -103,16 +104,16 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="held-out dataset folders for the periodic evaluation (default: fixed training batches)")
     p.add_argument("--out", required=True, help="run folder (checkpoints, logs, summary)")
     add_config_arguments(p)
-    p.add_argument("--steps", type=int, help="optimisation steps (default: the preset's)")
-    p.add_argument("--batch-size", type=int, help="sequences per step and rank")
-    p.add_argument("--lr", type=float, help="Adam learning rate (default: the preset's; paper 3e-4, cpu 1e-3)")
-    p.add_argument("--pretrain-steps", type=int, help="single-frame perception pre-training steps, then frozen")
+    p.add_argument("--steps", type=positive_int, help="optimisation steps (default: the preset's)")
+    p.add_argument("--batch-size", type=positive_int, help="sequences per step and rank")
+    p.add_argument("--lr", type=positive_float, help="Adam learning rate (default: the preset's; paper 3e-4, cpu 1e-3)")
+    p.add_argument("--pretrain-steps", type=non_negative_int, help="single-frame perception pre-training steps, then frozen")
     p.add_argument("--seed", type=int)
-    p.add_argument("--eval-every", type=int)
-    p.add_argument("--checkpoint-every", type=int)
-    p.add_argument("--log-every", type=int)
-    p.add_argument("--eval-sequences", type=int, default=16, help="sequences of the periodic evaluation")
-    p.add_argument("--time-budget", type=float, default=None, metavar="MINUTES",
+    p.add_argument("--eval-every", type=positive_int)
+    p.add_argument("--checkpoint-every", type=positive_int)
+    p.add_argument("--log-every", type=positive_int)
+    p.add_argument("--eval-sequences", type=positive_int, default=16, help="sequences of the periodic evaluation")
+    p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
                    help="stop (with a checkpoint) after this many minutes of training")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from pfp_rl.cli.arguments import positive_int
 from pfp_rl.cli.evaluate import default_out
 
 
@@ -19,8 +20,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--data", nargs="+", default=None, metavar="PATH",
                    help="dataset folders to draw sequences from (default: collect 2 held-out intersection episodes)")
     p.add_argument("--out", default=None, help="output folder (default RUN/pictures)")
-    p.add_argument("--sequences", type=int, default=3, help="sequences to draw (default 3)")
-    p.add_argument("--samples", type=int, default=3, help="futures sampled per sequence (default 3)")
+    p.add_argument("--sequences", type=positive_int, default=3, help="sequences to draw (default 3)")
+    p.add_argument("--samples", type=positive_int, default=3, help="futures sampled per sequence (default 3)")
     p.add_argument("--seed", type=int, default=7, help="which windows are drawn")
     p.add_argument("--no-gif", action="store_true", help="PNG only")
     p.add_argument("--no-baseline", action="store_true",
