@@ -238,3 +238,27 @@ def test_without_observed_predictions_the_rewards_are_the_same(model):
     torch.testing.assert_close(a["next", keys.REWARD], b["next", keys.REWARD])
     torch.testing.assert_close(a["next", keys.HIDDEN], b["next", keys.HIDDEN])
     torch.testing.assert_close(a["next", COLLISION_RISK], b["next", COLLISION_RISK])
+
+
+def test_nan_actions_are_refused_naming_the_entry(model):
+    # issue 14: a NaN action used to pass through to a NaN reward with done False
+    env = PFPWorldModelEnv(model)
+    state = env.reset(_context(2))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(state.clone().set(keys.ACTION, torch.tensor([[0.0, float("nan")], [0.0, 0.0]])))
+
+
+def test_actions_outside_the_range_are_clipped_like_the_real_env(model):
+    env = PFPWorldModelEnv(model)
+    state = env.reset(_context(2))
+    wild = env.step(state.clone().set(keys.ACTION, torch.tensor([[3.0, -7.0], [0.5, 0.5]])))
+    clipped = env.step(state.clone().set(keys.ACTION, torch.tensor([[1.0, -1.0], [0.5, 0.5]])))
+    torch.testing.assert_close(wild[keys.NEXT, keys.HIDDEN], clipped[keys.NEXT, keys.HIDDEN])
+
+
+def test_an_action_of_the_wrong_shape_says_which_shape(model):
+    # issue 14: one action of shape [2] for a batch of 2 rollouts gave an unclear RuntimeError
+    env = PFPWorldModelEnv(model)
+    state = env.reset(_context(2))
+    with pytest.raises(ValueError, match=r"\[\*batch, 2\] = \[2, 2\].*got \[2\]"):
+        env.step(state.clone().set(keys.ACTION, torch.zeros(2)))

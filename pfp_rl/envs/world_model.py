@@ -366,6 +366,27 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         out.update(self.full_done_spec.zero(lead))
         return out
 
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        if self.action_conditioned:
+            tensordict = tensordict.clone(recurse=False).set(keys.ACTION, self._checked_action(tensordict))
+        return super()._step(tensordict)
+
+    def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The action [*batch, A], clipped to [-1, 1] as highway-env's ContinuousAction clips it; NaN, inf
+        or a shape that does not match the batch are refused."""
+        a = self.config.future.action_dim
+        if keys.ACTION not in tensordict.keys():
+            raise ValueError(f"PFPWorldModelEnv.step needs 'action' [*batch, {a}] (acceleration, steering in [-1, 1]).")
+        action = tensordict.get(keys.ACTION)
+        expected = (*tensordict.batch_size, a)
+        if tuple(action.shape) != expected:
+            raise ValueError(f"'action' must be [*batch, {a}] = {list(expected)} for this batch, got "
+                             f"{list(action.shape)}; give one action per imagined rollout.")
+        if not bool(torch.isfinite(action).all()):
+            raise ValueError(f"'action' holds NaN or inf ({int((~torch.isfinite(action)).sum())} of {action.numel()} "
+                             "values); a planner or policy upstream produced them.")
+        return action.clamp(-1.0, 1.0)
+
     def _continue_ended(self, tensordict: TensorDictBase) -> TensorDict:
         """The "reset" of imagined episodes that ended inside a rollout with ``break_when_any_done=False``
         (torchrl's planners run every candidate for the full horizon): there is no context to restart
