@@ -85,6 +85,50 @@ def _write_manifest(path: Path, manifest: dict) -> None:
     os.replace(tmp, path / MANIFEST)  # atomic: a crash leaves the old or the new manifest
 
 
+LOCK = ".writer.lock"
+"""Held by the one ``collect`` writing a dataset; holds the writer's pid."""
+
+
+class DatasetLock:
+    """One writer per dataset folder: ``PATH/.writer.lock`` created exclusively, holding the writer's pid.
+
+    A second writer is refused with the first one's pid; a lock whose process is gone (a crash, a kill -9)
+    is reported as stale with the command that clears it. Use as a context manager.
+    """
+
+    def __init__(self, path: Path) -> None:
+        self.file = Path(path) / LOCK
+
+    def __enter__(self) -> DatasetLock:
+        try:
+            fd = os.open(self.file, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            text = self.file.read_text().strip() if self.file.exists() else ""
+            pid = int(text) if text.isdigit() else None
+            if pid is not None and _running(pid):
+                raise ValueError(f"{str(self.file.parent)!r} is being written by another `pfp-rl collect` (pid {pid}); "
+                                 "wait for it to finish, or collect into another --out.") from None
+            raise ValueError(f"{str(self.file.parent)!r} has a stale writer lock (pid {pid or '?'} is not running: it "
+                             f"crashed or was killed). Its finished episodes are safe; remove the lock with "
+                             f"`rm {self.file}` and run again to continue.") from None
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.file.unlink(missing_ok=True)
+
+
+def _running(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
 def _check_output_path(path: Path) -> dict | None:
     """The existing manifest if ``path`` is one of our datasets, None if it is new or empty."""
     if not path.exists():
@@ -94,7 +138,7 @@ def _check_output_path(path: Path) -> dict | None:
                          "Pass a new or empty folder, or an existing dataset to append to.")
     if (path / MANIFEST).exists():
         return json.loads((path / MANIFEST).read_text())
-    if any(path.iterdir()):
+    if any(p.name != LOCK for p in path.iterdir()):
         raise ValueError(f"Output path {str(path)!r} exists and holds something else (no {MANIFEST}); "
                          "pass a new or empty folder, or an existing dataset to append to.")
     return None
@@ -162,19 +206,35 @@ def collect_expert_data(
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}.")
     path = Path(path)
-    old = _check_output_path(path)
     mpp = metres_per_pixel or get_scenario(scenario).metres_per_pixel
     settings = {"scenario": scenario, "frame_rate": frame_rate, "image_size": list(image_size),
                 "metres_per_pixel": mpp, "dagger": None if dagger is None else dagger.manifest()}
+    _existing_manifest(path, settings)
+    # Validates the frame rate against the scenario (and a DAgger policy) before any work starts.
+    limit = _episode_limit(scenario, frame_rate, duration)
+    per_episode = limit + 1 if dagger is None else frames_bound(dagger, limit, dagger.check(image_size))
+    path.mkdir(parents=True, exist_ok=True)
+    with DatasetLock(path):
+        _collect_into(path, _existing_manifest(path, settings), settings, scenario, episodes, seed=seed,
+                      per_episode=per_episode, duration=duration, workers=workers, progress=progress, dagger=dagger)
+    return load_expert_data(path)
+
+
+def _existing_manifest(path: Path, settings: dict) -> dict | None:
+    """The manifest of the dataset at ``path`` (None if new), refused if its settings differ."""
+    old = _check_output_path(path)
     if old is not None:
         clash = {k: (old.get(k), v) for k, v in settings.items() if old.get(k) != v}
         if clash:
             raise ValueError(f"Cannot append to {str(path)!r}: settings differ (existing, requested): {clash}. "
                              "Use the dataset's settings or a new output path.")
-    # Validates the frame rate against the scenario (and a DAgger policy) before any work starts.
-    limit = _episode_limit(scenario, frame_rate, duration)
-    per_episode = limit + 1 if dagger is None else frames_bound(dagger, limit, dagger.check(image_size))
-    path.mkdir(parents=True, exist_ok=True)
+    return old
+
+
+def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, episodes: int, *, seed: int | None,
+                  per_episode: int, duration: float | None, workers: int, progress: bool,
+                  dagger: DaggerSettings | None) -> None:
+    """Collect and write, episode by episode; the caller holds the dataset's :class:`DatasetLock`."""
     manifest = old or {
         "format_version": FORMAT_VERSION, **settings, "classes": list(CLASSES), "commands": list(COMMANDS),
         "episodes": 0, "frames": 0, "seeds": [], "episode_lengths": [], "capacity": 0,
@@ -190,7 +250,8 @@ def collect_expert_data(
     if manifest["frames"] and manifest["capacity"] < need:
         storage = _grow(path, storage, manifest["frames"], need)
     manifest["capacity"] = max(manifest["capacity"], need)
-    kwargs = dict(image_size=tuple(image_size), metres_per_pixel=mpp, frame_rate=frame_rate, duration=duration)
+    kwargs = dict(image_size=tuple(settings["image_size"]), metres_per_pixel=settings["metres_per_pixel"],
+                  frame_rate=settings["frame_rate"], duration=duration)
     jobs = [(scenario, s, kwargs, dagger) for s in seeds]
     bar = tqdm(total=episodes, desc=f"collect {scenario}", unit="episode", disable=not progress)
     pool = mp.get_context("fork").Pool(workers) if workers > 1 else None
@@ -211,7 +272,6 @@ def collect_expert_data(
         bar.close()
         if pool:
             pool.terminate()
-    return load_expert_data(path)
 
 
 def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDictReplayBuffer, dict]:
@@ -238,6 +298,6 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
 
 
 __all__ = [
-    "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
+    "DatasetLock", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
     "collect_expert_data", "load_expert_data",
 ]

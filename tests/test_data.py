@@ -2,9 +2,11 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -175,3 +177,41 @@ def test_cli_collect(tmp_path):
     from pfp_rl.cli import main
 
     assert main(["collect", "--scenario", "moon", "--episodes", "1", "--out", str(tmp_path / "y")]) == 2
+
+
+def test_a_second_writer_is_refused_with_the_first_ones_pid(highway_dataset):
+    # issue 14: two `collect` runs into one --out used to mix their episodes silently
+    before = load_expert_data(highway_dataset)[1]
+    with data.DatasetLock(highway_dataset):
+        with pytest.raises(ValueError, match=rf"being written by another `pfp-rl collect` \(pid {os.getpid()}\)"):
+            collect_expert_data(highway_dataset, "intersection", 1, **SMALL)
+    assert load_expert_data(highway_dataset)[1] == before
+    assert not (highway_dataset / data.LOCK).exists()
+
+
+def test_a_stale_lock_says_how_to_clear_it(highway_dataset):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (highway_dataset / data.LOCK).write_text(str(dead.pid))
+    try:
+        with pytest.raises(ValueError, match=rf"stale writer lock \(pid {dead.pid} is not running.*rm "):
+            collect_expert_data(highway_dataset, "intersection", 1, **SMALL)
+    finally:
+        (highway_dataset / data.LOCK).unlink()
+
+
+@pytest.mark.slow
+def test_two_concurrent_collects_into_one_folder(tmp_path):
+    out = tmp_path / "cc"
+    cli = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "collect",
+           "--scenario", "intersection", "--resolution", "16", "--duration", "4", "--out", str(out), "--no-progress"]
+    first = subprocess.Popen([*cli, "--episodes", "40"], stderr=subprocess.PIPE, text=True)  # outlasts the second's start
+    while not (out / data.LOCK).exists() and first.poll() is None:
+        time.sleep(0.05)
+    second = subprocess.run([*cli, "--episodes", "2", "--seed", "100"], capture_output=True, text=True, timeout=120)
+    assert first.wait(timeout=300) == 0
+    assert second.returncode == 2 and "being written by another" in second.stderr and "Traceback" not in second.stderr
+    buffer, manifest = load_expert_data(out)
+    assert manifest["seeds"] == list(range(40))
+    episode = buffer.storage.get(slice(0, manifest["frames"]))[keys.EPISODE]
+    assert torch.equal(episode, torch.repeat_interleave(torch.arange(40), torch.tensor(manifest["episode_lengths"])))
