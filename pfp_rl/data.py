@@ -147,22 +147,33 @@ def _check_output_path(path: Path) -> dict | None:
 def _open_storage(path: Path, capacity: int, frames: int) -> LazyMemmapStorage:
     storage = LazyMemmapStorage(capacity, scratch_dir=path / STORAGE, existsok=True)
     if frames:
+        _check_files(path / STORAGE)  # before loading: opening a memmap extends a short file with zeros
         storage.loads(path / STORAGE)
         storage._len = frames  # the manifest is authoritative: drop a half-written last episode
     return storage
 
 
-def _check_files(storage: LazyMemmapStorage, sizes: dict[str, int]) -> None:
-    """Raise if a memmap file was shorter than its tensor (a copy cut short, a full disk).
+def _check_files(folder: Path) -> None:
+    """Raise if a memmap file is missing or shorter than its tensor (a copy cut short, a full disk), from
+    the shapes and dtypes in the storage's ``meta.json`` files, without opening the memmaps: opening one
+    would silently extend a short file with zeros, and the next load would find nothing wrong."""
+    def refuse(problem: str) -> ValueError:
+        return ValueError(f"The buffer at {str(folder)!r} is missing or truncated ({problem}); its files do not "
+                          "hold what was written. Re-collect it, or delete the folder.")
 
-    ``sizes`` are the file sizes measured *before* loading: opening a memmap silently extends a
-    short file with zeros.
-    """
-    for key, tensor in storage._storage.items(include_nested=True, leaves_only=True):
-        filename = str(Path(getattr(tensor, "filename", "") or "").resolve())
-        expected = tensor.numel() * tensor.element_size()
-        if sizes.get(filename, 0) < expected:
-            raise OSError(f"{key}: file {filename} had {sizes.get(filename, 0)} bytes, expected {expected}")
+    metas = sorted(folder.rglob("meta.json"))
+    if not metas:
+        raise refuse(f"no meta.json under {folder}")
+    for meta_file in metas:
+        for key, meta in json.loads(meta_file.read_text()).items():
+            if not isinstance(meta, dict) or "shape" not in meta or "dtype" not in meta:
+                continue
+            dtype = getattr(torch, meta["dtype"].removeprefix("torch."))
+            expected = math.prod(meta["shape"]) * torch.empty((), dtype=dtype).element_size()
+            file = meta_file.parent / f"{key}.memmap"
+            size = file.stat().st_size if file.exists() else 0
+            if size < expected:
+                raise refuse(f"{key}: file {file} has {size} bytes, expected {expected}")
 
 
 def _grow(path: Path, storage: LazyMemmapStorage, frames: int, capacity: int) -> LazyMemmapStorage:
@@ -282,11 +293,11 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
                                 "Collect one with `pfp-rl collect --out PATH`.")
     manifest = json.loads((path / MANIFEST).read_text())
     frames = manifest["frames"]
-    sizes = {str(f.resolve()): f.stat().st_size for f in (path / STORAGE).rglob("*.memmap")}
     try:
         storage = _open_storage(path, manifest["capacity"], frames)
-        _check_files(storage, sizes)
         last = storage.get(torch.tensor([frames - 1])) if frames else None
+    except ValueError:
+        raise
     except Exception as err:  # noqa: BLE001 - any failure here means missing or damaged files
         raise ValueError(f"The buffer at {str(path / STORAGE)!r} is missing or truncated ({err}); the manifest "
                          f"expects {frames} frames. Re-collect it, or delete the folder.") from err

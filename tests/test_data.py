@@ -148,6 +148,13 @@ def test_missing_and_truncated_buffers(highway_dataset, tmp_path):
         f.truncate(100)
     with pytest.raises(ValueError, match=r"missing or truncated .*Re-collect"):
         load_expert_data(path)
+    # issue 14: the check used to extend the file with zeros, so the second load trained on black frames
+    assert pixels.stat().st_size == 100
+    with pytest.raises(ValueError, match=r"missing or truncated .*pixels"):
+        load_expert_data(path)
+    with pytest.raises(ValueError, match=r"missing or truncated"):  # appending to it is refused alike
+        collect_expert_data(path, "intersection", 1, **SMALL)
+    assert pixels.stat().st_size == 100
     shutil.rmtree(path / data.STORAGE)
     with pytest.raises(ValueError, match=r"missing or truncated"):
         load_expert_data(path)
