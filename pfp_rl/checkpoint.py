@@ -27,6 +27,7 @@ Examples:
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import random
 import tempfile
@@ -116,11 +117,13 @@ def save_checkpoint(
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     config = config or model.config
+    state = model.state_dict()
     payload = {
         "format": FORMAT,
         "version": VERSION,
         "config": config.to_dict(),
-        "model": model.state_dict(),
+        "model": state,
+        "checksum": state_checksum(state),
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "step": int(step),
         "rng": rng_state() if rng else None,
@@ -139,6 +142,32 @@ def save_checkpoint(
         raise
     _fsync_dir(path.parent)
     return path
+
+
+def state_checksum(state: dict[str, torch.Tensor]) -> str:
+    """SHA-256 of a state dict's names, dtypes, shapes and bytes, in name order: written with every
+    checkpoint and verified on load, so a flipped byte in the weights is caught, not trained on."""
+    digest = hashlib.sha256()
+    for name in sorted(state):
+        tensor = state[name].detach().cpu().contiguous()
+        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
+        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    return digest.hexdigest()
+
+
+def check_weights(payload: dict[str, Any], *, source: str) -> None:
+    """Raise a CheckpointError if the weights do not match their checksum or are not finite."""
+    state = payload.get("model")
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{source} holds no model weights; use an earlier checkpoint or retrain.")
+    expected = payload.get("checksum")
+    if expected is not None and state_checksum(state) != expected:
+        raise CheckpointError(f"{source} is corrupt: its weights do not match the checksum written with them "
+                              "(a damaged copy or disk). Use an earlier checkpoint or retrain.")
+    bad = [name for name, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+    if bad:
+        raise CheckpointError(f"{source} has non-finite weights (NaN or inf) in {bad[:3]}"
+                              f"{f' and {len(bad) - 3} more' if len(bad) > 3 else ''}; use an earlier checkpoint.")
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -177,6 +206,7 @@ def load_checkpoint(path: str | os.PathLike, *, map_location: str | torch.device
     if payload.get("version", 0) > VERSION:
         raise CheckpointError(f"{str(path)!r} has checkpoint version {payload['version']}; this pfp_rl reads "
                               f"up to {VERSION}. Upgrade pfp_rl.")
+    check_weights(payload, source=repr(str(path)))
     return payload
 
 

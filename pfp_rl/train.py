@@ -393,6 +393,12 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
 
 
 def _diverged(message: str, ckpt_path: Path) -> None:
-    kept = f"the last good checkpoint is {ckpt_path}" if ckpt_path.exists() else "no checkpoint was written yet"
+    kept = "no checkpoint was written yet"
+    if ckpt_path.exists():
+        try:
+            load_checkpoint(ckpt_path)  # verifies its checksum and that its weights are finite
+            kept = f"the last good checkpoint is {ckpt_path}"
+        except CheckpointError as error:
+            kept = f"the last checkpoint, {ckpt_path}, is not good either ({error})"
     raise TrainingDiverged(f"{message}. Training stopped and wrote nothing more; {kept}. Lower train.lr or "
                            f"train.grad_clip, or check the data for extreme labels.")

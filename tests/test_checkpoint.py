@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import stat
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 import torch
 
 from pfp_rl.checkpoint import (
+    state_checksum,
     CheckpointError,
     load_checkpoint,
     load_model,
@@ -88,6 +90,51 @@ def test_truncated_checkpoint_is_a_clear_error(tmp_path, debug_model):
         load_model(path)
 
 
+def test_a_nan_weight_is_refused(tmp_path, debug_model):
+    # issue 14: a NaN weight loaded silently and gave tables of dashes; --resume called it good
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    payload = torch.load(path, weights_only=True)
+    name = next(k for k, v in payload["model"].items() if v.is_floating_point() and v.numel())
+    payload["model"][name].view(-1)[0] = float("nan")
+    payload.pop("checksum")  # a file without a checksum (written before checksums) is still checked for NaN
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match=r"non-finite weights .*" + re.escape(name)):
+        load_model(path)
+
+
+def test_flipped_bytes_in_the_weights_are_caught_by_the_checksum(tmp_path, debug_model):
+    # issue 14: of 20 random single-byte flips, 4 changed weights with no error
+    path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
+    payload = torch.load(path, weights_only=True)
+    name = next(k for k, v in payload["model"].items() if v.is_floating_point() and v.numel())
+    payload["model"][name].view(-1)[0] += 1e-3  # finite, plausible, wrong
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError, match="do not match the checksum"):
+        load_checkpoint(path)
+    rng = random.Random(0)
+    original = save_checkpoint(tmp_path / "good.pt", model=debug_model).read_bytes()
+    caught = 0
+    for _ in range(20):
+        data = bytearray(original)
+        data[rng.randrange(len(data))] ^= 0xFF
+        (tmp_path / "flip.pt").write_bytes(bytes(data))
+        try:
+            model = load_model(tmp_path / "flip.pt")
+        except CheckpointError:
+            caught += 1
+            continue
+        assert all(torch.equal(a, b) for a, b in zip(model.state_dict().values(), debug_model.state_dict().values()))
+    assert caught >= 1
+
+
+def test_shipped_checkpoints_carry_a_checksum():
+    from pfp_rl.study import default_checkpoint
+
+    for role in ("model", "planner"):
+        payload = load_checkpoint(default_checkpoint(role))
+        assert payload["checksum"] == state_checksum(payload["model"])
+
+
 def test_missing_and_foreign_files(tmp_path):
     with pytest.raises(CheckpointError, match="No checkpoint at"):
         load_checkpoint(tmp_path / "nope.pt")
@@ -109,6 +156,7 @@ def test_weights_that_do_not_fit(tmp_path, debug_model):
     payload_path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
     payload = torch.load(payload_path, weights_only=True)
     payload["model"].pop(next(iter(payload["model"])))
+    payload["checksum"] = state_checksum(payload["model"])  # a sound checkpoint of another architecture
     torch.save(payload, payload_path)
     with pytest.raises(CheckpointError, match="do not fit this model"):
         load_model(payload_path)
