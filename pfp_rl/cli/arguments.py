@@ -10,6 +10,8 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import tempfile
+from pathlib import Path
 
 
 def _number(text: str, kind: type, minimum: float, strict: bool, expected: str):
@@ -37,4 +39,39 @@ def positive_float(text: str) -> float:
     return _number(text, float, 0.0, True, "a number > 0")
 
 
-__all__ = ["non_negative_int", "positive_float", "positive_int"]
+def writable_folder(path, option: str) -> Path:
+    """``path`` as a folder this process can write (created if missing), checked before any long work.
+
+    Raises a ValueError naming ``option`` when it is a file or cannot be written.
+    """
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise ValueError(f"{option} {str(folder)!r} is a file; pass a folder (new or existing).")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".write-check-"):
+            pass
+    except OSError as error:
+        raise ValueError(f"{option} {str(folder)!r} cannot be written ({error.strerror or error}); pass a folder "
+                         "you can write to.") from None
+    return folder
+
+
+def checked_device(text: str | None) -> str | None:
+    """A ``--device`` that torch knows and this machine has (None: the command's default)."""
+    if text is None:
+        return None
+    import torch
+
+    try:
+        device = torch.device(text)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {text!r} is not a device torch knows; use cpu, cuda or cuda:N.") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"--device {text!r}: this machine has no CUDA GPU that torch can use; use --device cpu.")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {text!r}: there are {torch.cuda.device_count()} CUDA device(s).")
+    return text
+
+
+__all__ = ["checked_device", "non_negative_int", "positive_float", "positive_int", "writable_folder"]

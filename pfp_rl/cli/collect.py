@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import time
 
-from pfp_rl.cli.arguments import positive_float, positive_int
-from pfp_rl.envs.scenarios import SCENARIOS
+from pfp_rl.cli.arguments import positive_float, positive_int, writable_folder
+from pfp_rl.envs.scenarios import SCENARIOS, get_scenario
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -53,6 +53,8 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.dagger import DaggerSettings
     from pfp_rl.data import collect_expert_data
 
+    get_scenario(args.scenario)
+    writable_folder(args.out, "--out")
     start = time.perf_counter()
     dagger = None if args.dagger is None else DaggerSettings(
         args.dagger, policy_frames=tuple(args.policy_frames), expert_frames=args.expert_frames)

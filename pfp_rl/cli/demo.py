@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from pfp_rl.cli.arguments import positive_float, positive_int
+from pfp_rl.cli.arguments import checked_device, positive_float, positive_int, writable_folder
 
 
 def add_parser(subparsers) -> None:
@@ -27,6 +27,8 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.demo import run_demo
 
+    checked_device(args.device)
+    writable_folder(args.out, "--out")
     run_demo(args.out, quick=args.quick, device=args.device, workers=args.workers,
              train_minutes=args.train_minutes, progress=not args.no_progress, threads=args.threads or None)
     return 0

@@ -8,8 +8,9 @@ Examples:
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-from pfp_rl.cli.arguments import positive_int
+from pfp_rl.cli.arguments import positive_int, writable_folder
 from pfp_rl.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
 
@@ -43,6 +44,12 @@ def run(args: argparse.Namespace) -> int:
 
     from pfp_rl.cli.defaults import checkpoint_or_default
 
+    if args.video:
+        writable_folder(args.video, "--video")
+    if args.output:
+        if Path(args.output).is_dir():
+            raise ValueError(f"--output {args.output!r} is a folder; pass a file name for the table (e.g. drive.md).")
+        writable_folder(Path(args.output).parent, "--output's folder")
     planner_kwargs = {}
     if args.policy != "expert":
         args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "model")

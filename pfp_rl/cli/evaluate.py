@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pfp_rl.cli.arguments import positive_int
+from pfp_rl.cli.arguments import checked_device, positive_int, writable_folder
 
 
 def add_parser(subparsers) -> None:
@@ -41,8 +41,9 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.distributed import default_device
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
 
+    args.device = checked_device(args.device)
     args.checkpoint = checkpoint_or_default(args.checkpoint)
-    out = Path(args.out) if args.out else default_out(args.checkpoint)
+    out = writable_folder(args.out if args.out else default_out(args.checkpoint), "--out")
     data = data_or_fresh(args.data, args.checkpoint, out)
     report = evaluate_checkpoint(args.checkpoint, data, sequences=args.sequences, batch_size=args.batch_size,
                                  num_samples=args.samples, device=args.device or default_device(), seed=args.seed)

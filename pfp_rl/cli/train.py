@@ -13,7 +13,7 @@ import os
 import sys
 import typing
 
-from pfp_rl.cli.arguments import non_negative_int, positive_float, positive_int
+from pfp_rl.cli.arguments import checked_device, non_negative_int, positive_float, positive_int, writable_folder
 from pfp_rl.cli.errors import run_reporting_errors
 from pfp_rl.config import PRESETS, PFPConfig
 
@@ -135,6 +135,8 @@ def run(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(args.threads)
     config = build_config(args)
+    checked_device(args.device)
+    writable_folder(args.out, "--out")
     result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
                    resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
                    time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile,

@@ -6,9 +6,8 @@ writes ``sequence_<i>.png`` and ``sequence_<i>.gif``.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
-from pfp_rl.cli.arguments import positive_int
+from pfp_rl.cli.arguments import checked_device, positive_int, writable_folder
 from pfp_rl.cli.evaluate import default_out
 
 
@@ -37,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.sources import fixed_batches
     from pfp_rl.visualize import visualize
 
+    args.device = checked_device(args.device)
     args.checkpoint = checkpoint_or_default(args.checkpoint)
-    out = Path(args.out) if args.out else default_out(args.checkpoint, "pictures")
+    out = writable_folder(args.out if args.out else default_out(args.checkpoint, "pictures"), "--out")
     data = data_or_fresh(args.data, args.checkpoint, out)
     model = load_model(args.checkpoint, device=args.device or default_device())
     batches = fixed_batches(data, model.config, sequences=args.sequences, batch_size=args.sequences, seed=args.seed)
