@@ -129,6 +129,32 @@ def _running(pid: int) -> bool:
     return True
 
 
+MANIFEST_KEYS = ("scenario", "frame_rate", "image_size", "classes", "episodes", "frames", "seeds",
+                 "episode_lengths", "capacity")
+
+
+def read_manifest(path: Path) -> dict:
+    """The manifest of the dataset folder ``path``, checked: valid JSON, an object, with every key a loader
+    needs and consistent counts; a ValueError naming the file and what is wrong otherwise."""
+    file = Path(path) / MANIFEST
+    try:
+        manifest = json.loads(file.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{file} is not valid JSON ({error}); the dataset's manifest is damaged. Re-collect it.") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{file} holds a JSON {type(manifest).__name__}, not the manifest object `pfp-rl collect` "
+                         "writes. Re-collect it.")
+    missing = [k for k in MANIFEST_KEYS if k not in manifest]
+    if missing:
+        raise ValueError(f"{file} lacks {missing}; it was not written by `pfp-rl collect` or is damaged. Re-collect it.")
+    lengths = manifest["episode_lengths"]
+    if not isinstance(lengths, list) or sum(lengths) != manifest["frames"] or len(lengths) != manifest["episodes"]:
+        raise ValueError(f"{file} is inconsistent: {manifest['episodes']} episodes and {manifest['frames']} frames, "
+                         f"but episode_lengths sum to {sum(lengths) if isinstance(lengths, list) else '?'} over "
+                         f"{len(lengths) if isinstance(lengths, list) else '?'} episodes. Re-collect it.")
+    return manifest
+
+
 def _check_output_path(path: Path) -> dict | None:
     """The existing manifest if ``path`` is one of our datasets, None if it is new or empty."""
     if not path.exists():
@@ -137,7 +163,7 @@ def _check_output_path(path: Path) -> dict | None:
         raise ValueError(f"Output path {str(path)!r} exists and is a file; expected a dataset folder. "
                          "Pass a new or empty folder, or an existing dataset to append to.")
     if (path / MANIFEST).exists():
-        return json.loads((path / MANIFEST).read_text())
+        return read_manifest(path)
     if any(p.name != LOCK for p in path.iterdir()):
         raise ValueError(f"Output path {str(path)!r} exists and holds something else (no {MANIFEST}); "
                          "pass a new or empty folder, or an existing dataset to append to.")
@@ -291,7 +317,7 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
     if not (path / MANIFEST).exists():
         raise FileNotFoundError(f"No expert dataset at {str(path)!r}: {MANIFEST} is missing. "
                                 "Collect one with `pfp-rl collect --out PATH`.")
-    manifest = json.loads((path / MANIFEST).read_text())
+    manifest = read_manifest(path)
     frames = manifest["frames"]
     try:
         storage = _open_storage(path, manifest["capacity"], frames)
@@ -309,6 +335,6 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
 
 
 __all__ = [
-    "DatasetLock", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
+    "DatasetLock", "read_manifest", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
     "collect_expert_data", "load_expert_data",
 ]

@@ -58,9 +58,9 @@ DEMO_SIZES = {
 
 def _collect(path: Path, scenario: str, episodes: int, *, seed: int, size: DemoSize, image_size, workers: int,
              progress: bool) -> None:
-    from pfp_rl.data import MANIFEST, collect_expert_data
+    from pfp_rl.data import MANIFEST, collect_expert_data, read_manifest
 
-    have = json.loads((path / MANIFEST).read_text())["episodes"] if (path / MANIFEST).exists() else 0
+    have = read_manifest(path)["episodes"] if (path / MANIFEST).exists() else 0
     if have >= episodes:
         return
     collect_expert_data(path, scenario, episodes - have, seed=seed + have, image_size=tuple(image_size),

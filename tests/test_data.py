@@ -222,3 +222,29 @@ def test_two_concurrent_collects_into_one_folder(tmp_path):
     assert manifest["seeds"] == list(range(40))
     episode = buffer.storage.get(slice(0, manifest["frames"]))[keys.EPISODE]
     assert torch.equal(episode, torch.repeat_interleave(torch.arange(40), torch.tensor(manifest["episode_lengths"])))
+
+
+@pytest.mark.parametrize("text, match", [
+    ("{not json", r"manifest.json is not valid JSON"),
+    ("[1, 2]", r"manifest.json holds a JSON list"),
+    ('{"scenario": "intersection"}', r"manifest.json lacks \['frame_rate'"),
+])
+def test_a_damaged_manifest_names_the_file_and_what_is_wrong(highway_dataset, tmp_path, text, match):
+    # issue 14: a manifest without frames or one that is a JSON list gave tracebacks
+    path = tmp_path / "damaged"
+    shutil.copytree(highway_dataset, path)
+    (path / data.MANIFEST).write_text(text)
+    with pytest.raises(ValueError, match=match):
+        load_expert_data(path)
+    with pytest.raises(ValueError, match=match):
+        collect_expert_data(path, "intersection", 1, **SMALL)
+
+
+def test_a_manifest_whose_counts_disagree_is_refused(highway_dataset, tmp_path):
+    path = tmp_path / "counts"
+    shutil.copytree(highway_dataset, path)
+    manifest = json.loads((path / data.MANIFEST).read_text())
+    manifest["frames"] += 7
+    (path / data.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="inconsistent"):
+        load_expert_data(path)

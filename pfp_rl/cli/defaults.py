@@ -5,7 +5,6 @@ episodes collected on the spot, at the checkpoint's resolution, on seeds no stud
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 FRESH_SEED = 900_000
@@ -30,11 +29,11 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
         return list(data)
     from pfp_rl.checkpoint import load_checkpoint
     from pfp_rl.config import PFPConfig
-    from pfp_rl.data import MANIFEST, collect_expert_data
+    from pfp_rl.data import MANIFEST, collect_expert_data, read_manifest
 
     config = PFPConfig.from_dict(load_checkpoint(checkpoint)["config"])
     path = out / "data" / scenario
-    if (path / MANIFEST).exists() and json.loads((path / MANIFEST).read_text())["episodes"] >= episodes:
+    if (path / MANIFEST).exists() and read_manifest(path)["episodes"] >= episodes:
         return [str(path)]
     print(f"no --data given: collecting {episodes} held-out {scenario} episodes into {path}")
     collect_expert_data(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size))
