@@ -59,6 +59,9 @@ class DataConfig:
     """N_c: future steps of the linearly extrapolated control loss (not given by the paper)."""
     num_commands: int = 4
     """High-level commands, see ``pfp_rl.envs.expert.COMMANDS``."""
+    frame_rate: int = 5
+    """Frames per second of the data (paper: 5 Hz): what one step of the past, future and control means.
+    Checked against every dataset it trains on or is tested on."""
 
     def __post_init__(self) -> None:
         _positive_ints("data.image_size", tuple(self.image_size))
@@ -72,6 +75,8 @@ class DataConfig:
             f"got {self.control_horizon}.",
         )
         _check(self.num_commands >= 1, f"data.num_commands must be >= 1, got {self.num_commands}.")
+        _check(isinstance(self.frame_rate, int) and self.frame_rate >= 1,
+               f"data.frame_rate must be a positive int (Hz), got {self.frame_rate!r}.")
 
     @property
     def sequence_length(self) -> int:

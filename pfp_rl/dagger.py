@@ -61,9 +61,13 @@ class DaggerSettings:
         if not isinstance(self.expert_frames, int) or self.expert_frames < 1:
             raise ValueError(f"expert_frames must be a positive int, got {self.expert_frames!r}.")
 
-    def check(self, image_size: tuple[int, int]) -> int:
-        """Load the checkpoint's config, check it sees ``image_size`` pixels; returns its past frames T."""
+    def check(self, image_size: tuple[int, int], frame_rate: int) -> int:
+        """Load the checkpoint's config, check it sees ``image_size`` pixels at ``frame_rate``; returns its
+        past frames T."""
         data = checkpoint_config(load_checkpoint(self.checkpoint), source=str(self.checkpoint)).data
+        if data.frame_rate != frame_rate:
+            raise ValueError(f"The DAgger policy {self.checkpoint} steps at {data.frame_rate} Hz; collect with "
+                             f"--frame-rate {data.frame_rate}, not {frame_rate}.")
         if tuple(data.image_size) != tuple(image_size):
             h, w = data.image_size
             raise ValueError(f"The DAgger policy {self.checkpoint} sees {h}x{w} pixels; collect at that "
@@ -127,7 +131,7 @@ def collect_dagger_episode(scenario: str, seed: int, *, settings: DaggerSettings
     Returns the take-over episodes in the stored layout, without ``"episode"`` (see :func:`split_takeovers`).
     """
     torch.set_num_threads(1)  # workers run side by side
-    settings.check(image_size)
+    settings.check(image_size, frame_rate)
     model = load_model(settings.checkpoint)
     data = model.config.data
     command = "straight" if get_scenario(scenario).kind == "highway" else None

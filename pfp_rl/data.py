@@ -249,7 +249,7 @@ def collect_expert_data(
     _existing_manifest(path, settings)
     # Validates the frame rate against the scenario (and a DAgger policy) before any work starts.
     limit = _episode_limit(scenario, frame_rate, duration)
-    per_episode = limit + 1 if dagger is None else frames_bound(dagger, limit, dagger.check(image_size))
+    per_episode = limit + 1 if dagger is None else frames_bound(dagger, limit, dagger.check(image_size, frame_rate))
     path.mkdir(parents=True, exist_ok=True)
     with DatasetLock(path):
         _collect_into(path, _existing_manifest(path, settings), settings, scenario, episodes, seed=seed,

@@ -105,12 +105,13 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
         raise ValueError(f"episodes must be >= 1, got {episodes}.")
     if model is None and checkpoint is not None:
         model = load_model(checkpoint)
-    if model is not None:
-        image_size = tuple(model.config.data.image_size)
+    frame_rate = 5
+    if model is not None:  # the env runs at the model's image size and frame rate
+        image_size, frame_rate = tuple(model.config.data.image_size), model.config.data.frame_rate
     if command is None and policy != "expert" and scenario in ("highway", "merge", "racetrack"):
         command = "straight"  # a policy-driven ego keeps its lane unless told otherwise
-    env = with_init_tracker(make_highway_env(scenario, image_size=image_size, seed=seed, expert=policy == "expert",
-                                             command=command))
+    env = with_init_tracker(make_highway_env(scenario, image_size=image_size, frame_rate=frame_rate, seed=seed,
+                                             expert=policy == "expert", command=command))
     session = env.base_env.session
     reward = SceneReward.from_bev_spec(session.spec) if model is not None else None
     actor = make_policy(policy, model, env, planner=planner, reward=reward, **planner_kwargs)

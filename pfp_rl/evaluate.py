@@ -48,7 +48,6 @@ from pfp_rl.model import PFPModel
 __all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown", "TASKS"]
 
 TASKS = ("segmentation", "depth", "flow")
-FRAME_RATE = 5.0  # Hz, as the collected data and the paper
 
 
 def _per_image(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -192,7 +191,7 @@ def evaluate(
         "sequences": sequences,
         "num_samples": num_samples,
         "horizons": list(range(1, n_f + 1)),
-        "frame_rate": FRAME_RATE,
+        "frame_rate": float(data.frame_rate),
         "methods": list(methods),
         "perception": perception,
         "diversity": diversity,

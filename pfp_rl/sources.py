@@ -56,6 +56,13 @@ def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset
             f"{path} has {len(classes)} segmentation classes {classes} but the config expects "
             f"data.num_classes={data.num_classes}; set num_classes={len(classes)} or re-collect the data."
         )
+    rate = manifest.get("frame_rate")
+    if rate != data.frame_rate:
+        raise ValueError(
+            f"{path} was collected at {rate} Hz but the config ({config.name!r}) steps at data.frame_rate = "
+            f"{data.frame_rate} Hz, so its horizons would mean other times. Collect with `pfp-rl collect "
+            f"--frame-rate {data.frame_rate}`, or train a config with data.frame_rate={rate}."
+        )
     commands = manifest.get("commands", [])
     if len(commands) > data.num_commands:
         raise ValueError(

@@ -152,7 +152,7 @@ def test_sample_diversity_and_sigma_are_reported():
 
 
 _MANIFEST = {"image_size": [32, 32], "classes": ["a"] * 6, "commands": ["s", "l", "r", "u"], "frames": 40,
-             "episode_lengths": [20, 20]}
+             "episode_lengths": [20, 20], "frame_rate": 5}
 
 
 @pytest.mark.parametrize("change, match", [
@@ -161,6 +161,8 @@ _MANIFEST = {"image_size": [32, 32], "classes": ["a"] * 6, "commands": ["s", "l"
     ({"commands": ["c"] * 6}, "6 commands .*num_commands=4"),
     ({"episode_lengths": [5, 6]}, "longest episode .* 6 frames, .* S = past_frames \\+ future_frames = 3 \\+ 4 = 7"),
     ({"frames": 0}, "holds no frames"),
+    # issue 14: a 10 Hz dataset was evaluated with a 5 Hz model, its horizons labelled as 0.2 s steps
+    ({"frame_rate": 10}, r"collected at 10 Hz .* data.frame_rate = 5 Hz.*--frame-rate 5"),
 ])
 def test_incompatible_data_is_a_clear_error(change, match):
     with pytest.raises(ValueError, match=match):
@@ -207,3 +209,4 @@ def test_perception_from_a_run_without_the_flow_estimator_names_the_missing_part
     with pytest.raises(CheckpointError, match="has no pre-trained flow estimator.*decoder.present_flow=True"):
         _train(cfg.replace(decoder={"present_flow": True}), tmp_path / "second",
                perception_from=Path(first.checkpoint).with_name(PERCEPTION_CHECKPOINT))
+

@@ -36,5 +36,6 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
     if (path / MANIFEST).exists() and read_manifest(path)["episodes"] >= episodes:
         return [str(path)]
     print(f"no --data given: collecting {episodes} held-out {scenario} episodes into {path}")
-    collect_expert_data(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size))
+    collect_expert_data(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size),
+                        frame_rate=config.data.frame_rate)
     return [str(path)]
