@@ -279,6 +279,8 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     if main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+    if main and payload is not None:
+        _trim_logs(out, int(payload["step"]))
     loggers = _Loggers(out, enabled=main, tensorboard=tensorboard)
     start = time.monotonic()
 
@@ -390,6 +392,18 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     if main:
         (out / "train_summary.json").write_text(json.dumps(asdict(result), indent=2))
     return result
+
+
+def _trim_logs(out: Path, step: int) -> None:
+    """Drop the CSV log rows after ``step`` (the checkpoint resumed from): a run killed after its last
+    checkpoint had logged steps that the resumed run logs again. Pre-training logs are kept (it is not redone)."""
+    for csv in (out / "logs" / "scalars").rglob("*.csv"):
+        if csv.parent.name == "pretrain":
+            continue
+        lines = csv.read_text().splitlines()
+        kept = [line for line in lines if line and float(line.split(",", 1)[0]) <= step]
+        if len(kept) != len(lines):
+            csv.write_text("".join(f"{line}\n" for line in kept))
 
 
 def _diverged(message: str, ckpt_path: Path) -> None:

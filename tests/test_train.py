@@ -65,6 +65,18 @@ def test_resume_gives_the_same_weights_as_an_uninterrupted_run(tmp_path):
     assert not any(p.requires_grad for p in a.parts["perception"].semantic.parameters())  # frozen after pre-training
 
 
+def test_resume_logs_each_step_once(tmp_path):
+    # issue 14: --resume wrote duplicate CSV rows for the steps logged after the last checkpoint
+    cfg = _config(log_every=1)
+    _train(cfg.replace(train={"steps": 2}), tmp_path / "run")
+    loss = tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv"
+    with loss.open("a") as f:
+        f.write("3,999.0\n")  # logged by a run killed after its checkpoint at step 2
+    _train(cfg, tmp_path / "run", resume=True)
+    steps = [float(line.split(",")[0]) for line in loss.read_text().splitlines()]
+    assert steps == [1, 2, 3, 4] and "999" not in loss.read_text()
+
+
 def test_a_second_run_starts_from_the_first_runs_pretrained_perception(tmp_path):
     cfg = _config(pretrain_steps=2, steps=2).replace(decoder={"present_path": "warp", "pinned_class": 4})
     _train(cfg, tmp_path / "first")
