@@ -202,6 +202,22 @@ def _check_files(folder: Path) -> None:
                 raise refuse(f"{key}: file {file} has {size} bytes, expected {expected}")
 
 
+BYTES_PER_PIXEL = 32
+"""Stored bytes per pixel of a frame, rounded up: pixels 3, segmentation 8, depth 4 + 1, flow 8 + 1."""
+
+
+def _check_free_space(path: Path, settings: dict, *, new_frames: int, copied_frames: int) -> None:
+    """Refuse, before any work, a collection the disk cannot hold: a memmap written on a full disk
+    crashes the process (SIGBUS) instead of raising."""
+    h, w = settings["image_size"]
+    need = (new_frames + copied_frames) * (h * w * BYTES_PER_PIXEL + 1024)
+    free = shutil.disk_usage(path).free
+    if need > free:
+        raise ValueError(f"Collecting into {str(path)!r} needs about {need / 1e6:.0f} MB and its disk has "
+                         f"{free / 1e6:.0f} MB free; free some space, collect fewer or shorter episodes, or use "
+                         "another --out.")
+
+
 def _grow(path: Path, storage: LazyMemmapStorage, frames: int, capacity: int) -> LazyMemmapStorage:
     """Copy the storage into a larger one (LazyMemmapStorage has a fixed size)."""
     tmp = path / (STORAGE + ".grow")
@@ -283,10 +299,13 @@ def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, e
         raise ValueError(f"Seeds {repeated[:5]} are already in {str(path)!r}; pass another seed "
                          "(or none, to continue after the largest one).")
     need = manifest["frames"] + episodes * per_episode
+    _check_free_space(path, settings, new_frames=need - manifest["frames"],
+                      copied_frames=manifest["frames"] if manifest["capacity"] < need else 0)
     storage = _open_storage(path, max(manifest["capacity"], need), manifest["frames"])
     if manifest["frames"] and manifest["capacity"] < need:
         storage = _grow(path, storage, manifest["frames"], need)
     manifest["capacity"] = max(manifest["capacity"], need)
+    _write_manifest(path, manifest)  # a crash in the first episode leaves an empty dataset to append to
     kwargs = dict(image_size=tuple(settings["image_size"]), metres_per_pixel=settings["metres_per_pixel"],
                   frame_rate=settings["frame_rate"], duration=duration)
     jobs = [(scenario, s, kwargs, dagger) for s in seeds]

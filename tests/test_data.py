@@ -248,3 +248,26 @@ def test_a_manifest_whose_counts_disagree_is_refused(highway_dataset, tmp_path):
     (path / data.MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="inconsistent"):
         load_expert_data(path)
+
+
+def test_a_disk_too_small_is_refused_before_collecting(tmp_path, monkeypatch):
+    # issue 14: a full disk during collect segfaulted (a memmap write raises SIGBUS, not an error)
+    free = shutil.disk_usage(tmp_path)._replace(free=10_000)
+    monkeypatch.setattr(data.shutil, "disk_usage", lambda path: free)
+    with pytest.raises(ValueError, match=r"needs about \d+ MB and its disk has 0 MB free"):
+        collect_expert_data(tmp_path / "small", "intersection", 2, **SMALL)
+    assert not (tmp_path / "small" / data.LOCK).exists()
+
+
+def test_a_crash_in_the_first_episode_leaves_a_dataset_to_append_to(tmp_path, monkeypatch):
+    # issue 14: it left a folder without a manifest, which could not be appended to
+    def crash(self, *args, **kwargs):  # the first episode's frames are in the memmaps, then the process dies
+        raise RuntimeError("killed")
+
+    monkeypatch.setattr(data.LazyMemmapStorage, "dumps", crash)
+    with pytest.raises(RuntimeError, match="killed"):
+        collect_expert_data(tmp_path / "first", "intersection", 1, **SMALL)
+    assert any((tmp_path / "first" / data.STORAGE).rglob("*.memmap"))
+    monkeypatch.undo()
+    _, manifest = collect_expert_data(tmp_path / "first", "intersection", 1, **SMALL)
+    assert manifest["episodes"] == 1 and manifest["seeds"] == [0]
