@@ -34,6 +34,7 @@ from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys
 from pfp_rl.checkpoint import checkpoint_config, load_checkpoint, load_model
+from pfp_rl.config import DataConfig
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario
 from pfp_rl.policies import IS_INIT, ImitationPolicy, with_init_tracker
@@ -61,10 +62,11 @@ class DaggerSettings:
         if not isinstance(self.expert_frames, int) or self.expert_frames < 1:
             raise ValueError(f"expert_frames must be a positive int, got {self.expert_frames!r}.")
 
-    def check(self, image_size: tuple[int, int], frame_rate: int) -> int:
-        """Load the checkpoint's config, check it sees ``image_size`` pixels at ``frame_rate``; returns its
-        past frames T."""
-        data = checkpoint_config(load_checkpoint(self.checkpoint), source=str(self.checkpoint)).data
+    def check(self, image_size: tuple[int, int], frame_rate: int, data: DataConfig | None = None) -> int:
+        """Check the policy sees ``image_size`` pixels at ``frame_rate``; returns its past frames T. ``data``
+        is its model's ``config.data``, read from the checkpoint if not given."""
+        if data is None:
+            data = checkpoint_config(load_checkpoint(self.checkpoint), source=str(self.checkpoint)).data
         if data.frame_rate != frame_rate:
             raise ValueError(f"The DAgger policy {self.checkpoint} steps at {data.frame_rate} Hz; collect with "
                              f"--frame-rate {data.frame_rate}, not {frame_rate}.")
@@ -131,9 +133,9 @@ def collect_dagger_episode(scenario: str, seed: int, *, settings: DaggerSettings
     Returns the take-over episodes in the stored layout, without ``"episode"`` (see :func:`split_takeovers`).
     """
     torch.set_num_threads(1)  # workers run side by side
-    settings.check(image_size, frame_rate)
     model = load_model(settings.checkpoint)
     data = model.config.data
+    settings.check(image_size, frame_rate, data)
     command = "straight" if get_scenario(scenario).kind == "highway" else None
     env = with_init_tracker(make_highway_env(scenario, image_size=image_size, metres_per_pixel=metres_per_pixel,
                                              frame_rate=frame_rate, seed=seed, expert=False, command=command,

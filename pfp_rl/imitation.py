@@ -62,7 +62,7 @@ def with_new_control_head(model: PFPModel, **control) -> PFPModel:
     for name, part in model.parts.items():
         if name != "control":
             new.parts[name].load_state_dict(part.state_dict())
-    if not any(p.requires_grad for p in model.parts["perception"].semantic.parameters()):
+    if model.perception_frozen:
         new.freeze_perception()
     return new.eval()
 

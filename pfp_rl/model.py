@@ -207,6 +207,11 @@ class PFPModel(TensorDictSequential):
             if isinstance(part, Freezable):
                 part.freeze()
 
+    @property
+    def perception_frozen(self) -> bool:
+        """Whether :meth:`freeze_perception` was called (after pre-training, or by loading such a checkpoint)."""
+        return self._parts["perception"].semantic_frozen
+
     def with_latent_source(self, source: LatentSource) -> PFPModel:
         """A view of this model, sharing every weight, that draws the latent from ``source``.
 

@@ -156,3 +156,6 @@ def test_a_new_control_head_keeps_the_world_model(checkpoint):
             new = grid.parts[name].state_dict()
             assert all(torch.equal(v, new[k]) for k, v in part.state_dict().items()), name
     assert grid.parts["control"].trunk[0].in_features == 4 * model.parts["control"].trunk[0].in_features
+    assert not model.perception_frozen and not grid.perception_frozen
+    model.freeze_perception()
+    assert model.perception_frozen and with_new_control_head(model, pool_size=2).perception_frozen

@@ -12,9 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
-
-from pfp_rl.cli.arguments import positive_float, positive_int
+from pfp_rl.cli.arguments import positive_float, positive_int, writable_folder
 
 
 def add_parser(subparsers) -> None:
@@ -40,16 +38,12 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from pfp_rl.checkpoint import load_checkpoint, load_model, save_checkpoint
+    from pfp_rl.checkpoint import load_model, save_checkpoint
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.cli.train import parse_overrides
     from pfp_rl.imitation import fit_control_head, with_new_control_head
 
-    if args.steps < 1:
-        raise ValueError(f"--steps must be >= 1, got {args.steps}.")
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {str(out)!r} is a file; pass a folder for the run.")
+    out = writable_folder(args.out, "--out")
     if args.threads:
         torch.set_num_threads(args.threads)
     checkpoint = checkpoint_or_default(args.checkpoint)
@@ -63,8 +57,7 @@ def run(args: argparse.Namespace) -> int:
     result = fit_control_head(model, args.data, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                               seed=args.seed, eval_data=args.eval_data, progress=not args.no_progress)
     path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model, step=args.steps, rng=False,
-                           extra={"perception_frozen": bool(load_checkpoint(checkpoint)["extra"].get("perception_frozen")),
-                                  "imitation_from": str(checkpoint)})
+                           extra={"perception_frozen": model.perception_frozen, "imitation_from": str(checkpoint)})
     summary = {"checkpoint": str(path), "started_from": str(checkpoint), "data": list(args.data),
                "steps": result.steps, "train_loss_start": result.train_loss_start,
                "train_loss_end": result.train_loss_end, "heldout_loss_before": result.heldout_loss_before,

@@ -140,6 +140,11 @@ class PerceptionEncoder(nn.Module):
         self._semantic_frozen = True
         self.semantic.eval()
 
+    @property
+    def semantic_frozen(self) -> bool:
+        """Whether :meth:`freeze_semantic` was called."""
+        return getattr(self, "_semantic_frozen", False)
+
     def train(self, mode: bool = True) -> PerceptionEncoder:
         super().train(mode)
         if getattr(self, "_semantic_frozen", False):
