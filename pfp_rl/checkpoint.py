@@ -27,7 +27,6 @@ Examples:
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import random
 import tempfile
@@ -37,6 +36,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pfp_rl.checksum import tensors_checksum
 from pfp_rl.config import PFPConfig
 from pfp_rl.model import PFPModel, build_model
 
@@ -123,7 +123,7 @@ def save_checkpoint(
         "version": VERSION,
         "config": config.to_dict(),
         "model": state,
-        "checksum": state_checksum(state),
+        "checksum": tensors_checksum(state),
         "optimizer": optimizer.state_dict() if optimizer is not None else None,
         "step": int(step),
         "rng": rng_state() if rng else None,
@@ -144,24 +144,13 @@ def save_checkpoint(
     return path
 
 
-def state_checksum(state: dict[str, torch.Tensor]) -> str:
-    """SHA-256 of a state dict's names, dtypes, shapes and bytes, in name order: written with every
-    checkpoint and verified on load, so a flipped byte in the weights is caught, not trained on."""
-    digest = hashlib.sha256()
-    for name in sorted(state):
-        tensor = state[name].detach().cpu().contiguous()
-        digest.update(f"{name}:{tensor.dtype}:{tuple(tensor.shape)};".encode())
-        digest.update(tensor.reshape(-1).view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
-    return digest.hexdigest()
-
-
 def check_weights(payload: dict[str, Any], *, source: str) -> None:
     """Raise a CheckpointError if the weights do not match their checksum or are not finite."""
     state = payload.get("model")
     if not isinstance(state, dict):
         raise CheckpointError(f"{source} holds no model weights; use an earlier checkpoint or retrain.")
     expected = payload.get("checksum")
-    if expected is not None and state_checksum(state) != expected:
+    if expected is not None and tensors_checksum(state) != expected:
         raise CheckpointError(f"{source} is corrupt: its weights do not match the checksum written with them "
                               "(a damaged copy or disk). Use an earlier checkpoint or retrain.")
     bad = [name for name, t in state.items() if t.is_floating_point() and not bool(torch.isfinite(t).all())]

@@ -9,7 +9,11 @@ of the same ``"episode"``. The last frame of an episode has ``("next", "done")``
 invalid only if the episode's last transition had no next frame (never here: the env emits it).
 
 Episodes are written as soon as they finish (storage first, then the manifest), so an interrupted
-collection keeps every completed episode; the manifest's frame count is authoritative on reload.
+collection keeps every completed episode; the manifest's frame count is authoritative on reload. The
+manifest holds a SHA-256 of each episode's stored content (``episode_checksums``), verified on every
+load, and the storage's disk blocks are reserved when its files are created, so a disk that fills up
+during a collection raises an ``OSError`` instead of crashing the writer
+(:mod:`pfp_rl.reserved_storage`).
 
 Examples:
     >>> from pfp_rl.data import collect_expert_data, load_expert_data   # doctest: +SKIP
@@ -27,15 +31,17 @@ from pathlib import Path
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
+from pfp_rl.checksum import tensors_checksum
 from pfp_rl.dagger import DaggerSettings, frames_bound
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario, make_gym_env, time_limit_frames
+from pfp_rl.reserved_storage import ReservedMemmapStorage, reserve_files
 from pfp_rl.sampling import SequenceSampler, SequenceWindowSampler, balancing_weights
 
 MANIFEST = "manifest.json"
@@ -152,7 +158,32 @@ def read_manifest(path: Path) -> dict:
         raise ValueError(f"{file} is inconsistent: {manifest['episodes']} episodes and {manifest['frames']} frames, "
                          f"but episode_lengths sum to {sum(lengths) if isinstance(lengths, list) else '?'} over "
                          f"{len(lengths) if isinstance(lengths, list) else '?'} episodes. Re-collect it.")
+    checksums = manifest.setdefault("episode_checksums", [None] * len(lengths))  # None: collected before checksums
+    if not isinstance(checksums, list) or len(checksums) != len(lengths):
+        raise ValueError(f"{file} is inconsistent: {len(lengths)} episodes but "
+                         f"{len(checksums) if isinstance(checksums, list) else 'no list of'} episode checksums. "
+                         "Re-collect it.")
     return manifest
+
+
+def episode_checksum(storage, start: int, length: int) -> str:
+    """SHA-256 of the stored rows ``start .. start + length - 1`` (one episode), every key and byte."""
+    rows = storage.get(torch.arange(start, start + length))
+    return tensors_checksum({".".join(key) if isinstance(key, tuple) else key: value for key, value in
+                             rows.items(include_nested=True, leaves_only=True)})
+
+
+def _check_checksums(path: Path, storage, manifest: dict) -> None:
+    """Raise if an episode's stored content differs from the checksum written when it was collected."""
+    bad, start = [], 0
+    for episode, (length, expected) in enumerate(zip(manifest["episode_lengths"], manifest["episode_checksums"])):
+        if expected is not None and episode_checksum(storage, start, length) != expected:
+            bad.append(episode)
+        start += length
+    if bad:
+        raise ValueError(f"The buffer at {str(path)!r} is damaged: the content of episode(s) {bad[:10]}"
+                         f"{f' and {len(bad) - 10} more' if len(bad) > 10 else ''} differs from the checksum written "
+                         "when they were collected (a damaged copy or disk). Re-collect it.")
 
 
 def _check_output_path(path: Path) -> dict | None:
@@ -170,8 +201,8 @@ def _check_output_path(path: Path) -> dict | None:
     return None
 
 
-def _open_storage(path: Path, capacity: int, frames: int) -> LazyMemmapStorage:
-    storage = LazyMemmapStorage(capacity, scratch_dir=path / STORAGE, existsok=True)
+def _open_storage(path: Path, capacity: int, frames: int) -> ReservedMemmapStorage:
+    storage = ReservedMemmapStorage(capacity, scratch_dir=path / STORAGE, existsok=True)
     if frames:
         _check_files(path / STORAGE)  # before loading: opening a memmap extends a short file with zeros
         storage.loads(path / STORAGE)
@@ -218,11 +249,11 @@ def _check_free_space(path: Path, settings: dict, *, new_frames: int, copied_fra
                          "another --out.")
 
 
-def _grow(path: Path, storage: LazyMemmapStorage, frames: int, capacity: int) -> LazyMemmapStorage:
-    """Copy the storage into a larger one (LazyMemmapStorage has a fixed size)."""
+def _grow(path: Path, storage: ReservedMemmapStorage, frames: int, capacity: int) -> ReservedMemmapStorage:
+    """Copy the storage into a larger one (a LazyMemmapStorage has a fixed size)."""
     tmp = path / (STORAGE + ".grow")
     shutil.rmtree(tmp, ignore_errors=True)
-    bigger = LazyMemmapStorage(capacity, scratch_dir=tmp, existsok=True)
+    bigger = ReservedMemmapStorage(capacity, scratch_dir=tmp, existsok=True)
     bigger.set(torch.arange(frames), storage.get(torch.arange(frames)))
     bigger.dumps(tmp)
     shutil.rmtree(path / STORAGE)
@@ -290,7 +321,7 @@ def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, e
     """Collect and write, episode by episode; the caller holds the dataset's :class:`DatasetLock`."""
     manifest = old or {
         "format_version": FORMAT_VERSION, **settings, "classes": list(CLASSES), "commands": list(COMMANDS),
-        "episodes": 0, "frames": 0, "seeds": [], "episode_lengths": [], "capacity": 0,
+        "episodes": 0, "frames": 0, "seeds": [], "episode_lengths": [], "episode_checksums": [], "capacity": 0,
     }
     start = seed if seed is not None else (max(manifest["seeds"]) + 1 if manifest["seeds"] else 0)
     seeds = [start + k for k in range(episodes)]
@@ -304,6 +335,7 @@ def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, e
     storage = _open_storage(path, max(manifest["capacity"], need), manifest["frames"])
     if manifest["frames"] and manifest["capacity"] < need:
         storage = _grow(path, storage, manifest["frames"], need)
+    reserve_files(path / STORAGE)  # a dataset collected before reservation has sparse files
     manifest["capacity"] = max(manifest["capacity"], need)
     _write_manifest(path, manifest)  # a crash in the first episode leaves an empty dataset to append to
     kwargs = dict(image_size=tuple(settings["image_size"]), metres_per_pixel=settings["metres_per_pixel"],
@@ -320,6 +352,7 @@ def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, e
                 storage.set(torch.arange(n, n + t), frames)
                 manifest.update(episodes=manifest["episodes"] + 1, frames=n + t)
                 manifest["episode_lengths"].append(t)
+                manifest["episode_checksums"].append(episode_checksum(storage, n, t))
             storage.dumps(path / STORAGE)
             manifest["seeds"].append(s)
             _write_manifest(path, manifest)
@@ -349,11 +382,12 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
     if last is not None and int(last.get(keys.EPISODE)) != manifest["episodes"] - 1:
         raise ValueError(f"The buffer at {str(path)!r} does not match its manifest (last frame's episode "
                          f"{int(last.get(keys.EPISODE))}, expected {manifest['episodes'] - 1}). Re-collect it.")
+    _check_checksums(path, storage, manifest)
     buffer = TensorDictReplayBuffer(storage=storage, sampler=sampler) if sampler else TensorDictReplayBuffer(storage=storage)
     return buffer, manifest
 
 
 __all__ = [
-    "DatasetLock", "read_manifest", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
+    "DatasetLock", "episode_checksum", "read_manifest", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
     "collect_expert_data", "load_expert_data",
 ]

@@ -11,7 +11,6 @@ import pytest
 import torch
 
 from pfp_rl.checkpoint import (
-    state_checksum,
     CheckpointError,
     load_checkpoint,
     load_model,
@@ -19,6 +18,7 @@ from pfp_rl.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
+from pfp_rl.checksum import tensors_checksum
 from pfp_rl.config import PFPConfig
 from pfp_rl.model import build_model
 from pfp_rl.synthetic import random_batch
@@ -132,7 +132,7 @@ def test_shipped_checkpoints_carry_a_checksum():
 
     for role in ("model", "planner"):
         payload = load_checkpoint(default_checkpoint(role))
-        assert payload["checksum"] == state_checksum(payload["model"])
+        assert payload["checksum"] == tensors_checksum(payload["model"])
 
 
 def test_missing_and_foreign_files(tmp_path):
@@ -156,7 +156,7 @@ def test_weights_that_do_not_fit(tmp_path, debug_model):
     payload_path = save_checkpoint(tmp_path / "ckpt.pt", model=debug_model)
     payload = torch.load(payload_path, weights_only=True)
     payload["model"].pop(next(iter(payload["model"])))
-    payload["checksum"] = state_checksum(payload["model"])  # a sound checkpoint of another architecture
+    payload["checksum"] = tensors_checksum(payload["model"])  # a sound checkpoint of another architecture
     torch.save(payload, payload_path)
     with pytest.raises(CheckpointError, match="do not fit this model"):
         load_model(payload_path)

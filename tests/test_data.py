@@ -264,10 +264,50 @@ def test_a_crash_in_the_first_episode_leaves_a_dataset_to_append_to(tmp_path, mo
     def crash(self, *args, **kwargs):  # the first episode's frames are in the memmaps, then the process dies
         raise RuntimeError("killed")
 
-    monkeypatch.setattr(data.LazyMemmapStorage, "dumps", crash)
+    monkeypatch.setattr(data.ReservedMemmapStorage, "dumps", crash)
     with pytest.raises(RuntimeError, match="killed"):
         collect_expert_data(tmp_path / "first", "intersection", 1, **SMALL)
     assert any((tmp_path / "first" / data.STORAGE).rglob("*.memmap"))
     monkeypatch.undo()
     _, manifest = collect_expert_data(tmp_path / "first", "intersection", 1, **SMALL)
     assert manifest["episodes"] == 1 and manifest["seeds"] == [0]
+
+
+def test_a_flipped_byte_in_an_episode_is_caught_by_its_checksum(highway_dataset, tmp_path):
+    # issue 14: a damaged copy of the frames loaded silently
+    path = tmp_path / "flipped"
+    shutil.copytree(highway_dataset, path)
+    _, manifest = load_expert_data(path)
+    assert len(manifest["episode_checksums"]) == 4 and all(len(c) == 64 for c in manifest["episode_checksums"])
+    pixels = next((path / data.STORAGE).rglob("pixels.memmap"))
+    row = pixels.stat().st_size // manifest["capacity"]
+    offset = (manifest["episode_lengths"][0] + 3) * row  # a frame of episode 1
+    with open(pixels, "r+b") as f:
+        f.seek(offset)
+        byte = f.read(1)
+        f.seek(offset)
+        f.write(bytes([byte[0] ^ 0xFF]))
+    with pytest.raises(ValueError, match=r"damaged: the content of episode\(s\) \[1\] differs from the checksum"):
+        load_expert_data(path)
+
+
+def test_a_dataset_collected_before_checksums_loads_and_appending_adds_them(highway_dataset, tmp_path):
+    path = tmp_path / "legacy"
+    shutil.copytree(highway_dataset, path)
+    manifest = json.loads((path / MANIFEST).read_text())
+    del manifest["episode_checksums"]
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    _, loaded = load_expert_data(path)
+    assert loaded["episode_checksums"] == [None] * 4  # not verifiable, and said so
+    _, appended = collect_expert_data(path, "intersection", 1, **SMALL)
+    assert appended["episode_checksums"][:4] == [None] * 4 and len(appended["episode_checksums"][4]) == 64
+
+
+def test_a_manifest_with_a_checksum_list_of_the_wrong_length_is_refused(highway_dataset, tmp_path):
+    path = tmp_path / "short"
+    shutil.copytree(highway_dataset, path)
+    manifest = json.loads((path / MANIFEST).read_text())
+    manifest["episode_checksums"] = manifest["episode_checksums"][:2]
+    (path / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="4 episodes but 2 episode checksums"):
+        load_expert_data(path)

@@ -146,6 +146,34 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch
     assert all(torch.isfinite(v).all() for v in payload["model"].values() if v.is_floating_point())
 
 
+def test_a_run_that_diverges_after_a_damaged_checkpoint_says_it_is_not_good(tmp_path, monkeypatch):
+    # issue 14: the message called the last checkpoint good without looking at it
+    import pfp_rl.train as train_module
+
+    original = train_module.PFPLoss.from_config
+    latest = tmp_path / "run" / "checkpoints" / "latest.pt"
+
+    def poisoned(model, config):
+        loss = original(model, config)
+        forward, calls = loss.forward, []
+
+        def damaged_then_nan(td):
+            out = forward(td)
+            calls.append(1)
+            if len(calls) == 3:  # the checkpoint of step 2 is damaged on disk, then the loss diverges
+                latest.write_bytes(latest.read_bytes()[:1000])
+                out["loss_depth"] = out["loss_depth"] * float("nan")
+            return out
+
+        loss.forward = damaged_then_nan
+        return loss
+
+    monkeypatch.setattr(train_module.PFPLoss, "from_config", staticmethod(poisoned))
+    with pytest.raises(TrainingDiverged, match="non-finite at step 3.*the last checkpoint, .*latest.pt, is not good "
+                                               "either .*truncated or corrupt"):
+        _train(_config(eval_every=100), tmp_path / "run")
+
+
 def test_time_budget_stops_with_a_checkpoint(tmp_path):
     result = _train(_config(steps=1000), tmp_path / "run", time_budget_s=0.0)
     assert result.stopped == "time_budget" and result.step == 0
