@@ -311,3 +311,21 @@ def test_a_manifest_with_a_checksum_list_of_the_wrong_length_is_refused(highway_
     (path / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="4 episodes but 2 episode checksums"):
         load_expert_data(path)
+
+
+def test_a_reader_never_modifies_the_dataset(highway_dataset, tmp_path):
+    path = tmp_path / "read"
+    shutil.copytree(highway_dataset, path)
+
+    def snapshot():
+        return {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in sorted(path.rglob("*")) if p.is_file()}
+
+    before = snapshot()
+    buffer, _ = load_expert_data(path)
+    SequenceSampler(buffer, sequence_length=5, batch_size=8, seed=0).sample()
+    del buffer
+    assert snapshot() == before
+    if os.geteuid() != 0:  # root may write anyway; elsewhere a read-only copy must load
+        for p in path.rglob("*"):
+            p.chmod(p.stat().st_mode & ~0o222)
+        load_expert_data(path)[0].sample(4)
