@@ -4,7 +4,8 @@ A few frames of the expert driving an intersection are the context; resetting th
 on K copies of it draws K latents from the present distribution, so each row of the picture is one
 plausible future (predicted segmentation, N_f steps), all with the same ego action.
 
-    python examples/03_imagined_rollouts.py --checkpoint runs/cpu/checkpoints/latest.pt --samples 6
+    python examples/03_imagined_rollouts.py --samples 6          # the shipped model, pfp_rl/assets/cpu.pt
+    python examples/03_imagined_rollouts.py --checkpoint runs/cpu/checkpoints/latest.pt
 """
 from __future__ import annotations
 
@@ -19,17 +20,15 @@ from tensordict import TensorDict  # noqa: E402
 
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.checkpoint import load_model  # noqa: E402
-from pfp_rl.config import PFPConfig  # noqa: E402
-from pfp_rl.envs.bev import CLASSES  # noqa: E402
-from pfp_rl.envs.highway import make_highway_env  # noqa: E402
-from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward  # noqa: E402
-from pfp_rl.model import build_model  # noqa: E402
+from pfp_rl.envs import PFPWorldModelEnv, SceneReward, make_highway_env  # noqa: E402
+from pfp_rl.palette import colour_classes, legend_handles  # noqa: E402
+from pfp_rl.study import default_checkpoint  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> torch.Tensor:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--checkpoint", default=None, help="trained model (default: an untrained --preset model)")
-    parser.add_argument("--preset", default="debug", help="preset of the untrained model")
+    parser.add_argument("--checkpoint", default=str(default_checkpoint("model")),
+                        help="trained model (default: the shipped one, as `pfp-rl eval` uses)")
     parser.add_argument("--scenario", default="intersection")
     parser.add_argument("--samples", type=int, default=4, help="K futures")
     parser.add_argument("--steps", type=int, default=None, help="imagined steps (default N_f)")
@@ -38,12 +37,7 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
     parser.add_argument("--out", default="imagined_futures.png")
     args = parser.parse_args(argv)
 
-    if args.checkpoint:
-        model = load_model(args.checkpoint)
-    else:
-        print("No --checkpoint: an untrained model imagines noise; train one with `pfp-rl train`.")
-        cfg = PFPConfig.preset(args.preset).replace(future={"action_conditioning": True})
-        model = build_model(cfg).eval()
+    model = load_model(args.checkpoint).eval()
     data = model.config.data
     steps = args.steps or data.future_frames
 
@@ -63,15 +57,17 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
     for k in range(args.samples):
         axes[k, 0].imshow(past[keys.PIXELS][-1].permute(1, 2, 0).numpy())
         for i in range(steps):
-            axes[k, i + 1].imshow(segmentation[k, i].numpy(), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+            axes[k, i + 1].imshow(colour_classes(segmentation[k, i], data.num_classes), interpolation="nearest")
             if k == 0:
-                axes[k, i + 1].set_title(f"t+{i + 1}", fontsize=8)
+                axes[k, i + 1].set_title(f"+{(i + 1) / data.frame_rate:.1f} s", fontsize=8)
         axes[k, 0].set_ylabel(f"sample {k}", fontsize=8)
     axes[0, 0].set_title("present", fontsize=8)
     for ax in axes.flat:
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.suptitle(f"{args.samples} imagined futures ({', '.join(CLASSES)}: tab10 colours 0-5)", fontsize=8)
+    fig.suptitle(f"{args.samples} imagined futures", fontsize=8)
+    fig.legend(handles=legend_handles(data.num_classes), loc="upper center", bbox_to_anchor=(0.5, 0.08), ncol=6,
+               fontsize=7, frameon=False)
     fig.savefig(args.out, dpi=80, bbox_inches="tight")
     print(f"{args.samples} futures x {steps} steps -> {args.out}")
     return segmentation

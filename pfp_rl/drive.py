@@ -12,7 +12,8 @@ Per episode (:class:`EpisodeResult`):
 On highway scenarios a policy-driven ego gets the fixed command "straight" unless ``command`` is given.
 
 Videos (GIF) show the ego's view and, with a model, the imagined segmentation 1, N_f / 2 and N_f
-steps ahead, imagined from each step's context with the actions then actually taken.
+steps ahead, imagined from each step's context with the actions then actually taken; each frame is
+titled and carries the step, the time, and the speed, on-road and collision of that step.
 
 Examples:
     >>> results = drive("expert", scenario="highway", episodes=1, max_steps=5)  # doctest: +SKIP
@@ -32,17 +33,16 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from torchrl.envs.utils import step_mdp
 
-from pfp_rl import keys
+from pfp_rl import keys, video
 from pfp_rl.checkpoint import load_model
 from pfp_rl.envs.highway import make_highway_env
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, with_init_tracker
-from pfp_rl.visualize import colour_segmentation
+from pfp_rl.palette import PALETTE, colour_classes
 
 POLICIES: tuple[str, ...] = ("expert", "imitation", "plan")
 PolicyName = Literal["expert", "imitation", "plan"]
-# Label colours of the imagined segmentation (pfp_rl.envs.bev.CLASSES order).
 
 @dataclass
 class EpisodeResult:
@@ -135,7 +135,7 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
     td = env.reset()
     if hasattr(actor, "reset"):
         actor.reset()
-    speeds, on_road, times, pixels, actions = [], [], [], [], []
+    speeds, on_road, times, pixels, actions, collided = [], [], [], [], [], []
     total_reward, collision, done, arrived = 0.0, False, False, False
     steps = 0
     while steps < steps_cap and not done:
@@ -151,6 +151,7 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
         actions.append(td[keys.ACTION].clone())
         on_road.append(bool(ego.on_road))
         collision |= bool(ego.crashed)
+        collided.append(collision)
         total_reward += float(td[keys.NEXT, keys.REWARD])
         done = bool(td[keys.NEXT, keys.DONE])
         unwrapped = session.env.unwrapped
@@ -167,7 +168,7 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
         completion=float(completion), decision_ms=1000 * float(np.mean(times)) if times else 0.0,
         reward=total_reward,
     )
-    frames = (torch.stack(pixels), torch.stack(actions)) if record and pixels else None
+    frames = (torch.stack(pixels), torch.stack(actions), speeds, on_road, collided) if record and pixels else None
     return result, frames
 
 
@@ -214,23 +215,49 @@ class _Replay:
         return tensordict
 
 
-def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneReward | None, frame_rate: int) -> None:
-    import imageio.v2 as imageio
+def _video_views(pixels: torch.Tensor, actions: torch.Tensor, *, model: PFPModel | None,
+                 reward: SceneReward | None, frame_rate: int) -> list[tuple[str, np.ndarray]]:
+    """The titled views of a video: the ego's and, with a model, the imagined segmentation 1, N_f / 2, N_f steps ahead.
 
-    if frames is None:
-        return
-    pixels, actions = frames
-    panels = [pixels.permute(0, 2, 3, 1).numpy()]
+    Shapes:
+        pixels [S, 3, H, W] uint8, actions [S, 2] -> [(title, [S, H, W, 3] uint8)]
+    """
+    views = [("ego view", pixels.permute(0, 2, 3, 1).numpy())]
     if model is not None:
         seg = imagine_along(model, pixels, actions, reward=reward)
-        n_f = seg.shape[1]
-        for i in sorted({0, n_f // 2 - 1, n_f - 1}):
-            panels.append(np.stack([colour_segmentation(f, model.config.data.num_classes) for f in seg[:, max(i, 0)]]))
-    gap = np.full((*panels[0].shape[:2], 2, 3), 255, dtype=np.uint8)
-    video = np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=2)
-    video = video.repeat(4, axis=1).repeat(4, axis=2)  # nearest upsampling, small views are tiny
-    path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, list(video), duration=1000 / frame_rate, loop=0)
+        n_f, num_classes = seg.shape[1], model.config.data.num_classes
+        for i in sorted({max(n_f // 2 - 1, 0), 0, n_f - 1}):
+            views.append((f"imagined +{(i + 1) / frame_rate:.1f} s", colour_classes(seg[:, i], num_classes)))
+    return views
+
+
+def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneReward | None, frame_rate: int) -> None:
+    """A labelled GIF of one episode: titled panels, a status line per frame, the class legend below.
+
+    Args:
+        frames: ``_episode``'s recording, ``(pixels [S, 3, H, W] uint8, actions [S, 2], speeds [S] m/s,
+            on_road [S] bool, collided [S] bool: a collision at or before the step)``; step s is the
+            one taken from frame s, so its status is what that frame's decision led to.
+    """
+    if frames is None:
+        return
+    pixels, actions, speeds, on_road, collided = frames
+    views = _video_views(pixels, actions, model=model, reward=reward, frame_rate=frame_rate)
+    num_classes = model.config.data.num_classes if model is not None else len(PALETTE)
+    n = len(pixels)
+    status = [f"step {s + 1}/{n} · {s / frame_rate:.1f} s · speed {speeds[s]:.1f} m/s · "
+              f"{'on road' if on_road[s] else 'OFF ROAD'} · {'COLLISION' if collided[s] else 'no collision'}"
+              for s in range(n)]
+    factor = video.panel_upscale(pixels.shape[-1])
+    panels = [video.row([video.titled(video.upscale(v[s], factor), title) for title, v in views])
+              for s in range(n)]
+    width = max(panels[0].shape[1], max(video.text_width(line) for line in status))
+    legend = [video.legend_strip(width, num_classes)] if model is not None else []
+    alerts = [not road or crash for road, crash in zip(on_road, collided)]
+    labelled = [video.column([video.text_line(line, width, colour=video.ALERT if alert else video.TEXT), panel,
+                              *legend]) for line, panel, alert in zip(status, panels, alerts)]
+    # 16 colours: the 10 label and text colours exact, 6 for the noisy ego view (20 s: 0.8 MB; 48 colours: 1.4 MB)
+    video.write_gif(path, labelled, frame_ms=1000 / frame_rate, colours=16, num_classes=num_classes)
 
 
 def summarize(results: list[EpisodeResult]) -> dict[str, float]:
