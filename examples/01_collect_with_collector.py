@@ -6,6 +6,8 @@ collector's policy is irrelevant (None: random actions, ignored). Each stored fr
 episode id that a SliceSampler cuts sequences by (see 02_conditional_imitation.py).
 
     python examples/01_collect_with_collector.py --scenario intersection --frames 400 --out data/rb
+
+The views default to the cpu preset's 64x64 pixels, those of the shipped model that example 02 builds on.
 """
 from __future__ import annotations
 
@@ -15,15 +17,18 @@ import time
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, ReplayBuffer
 
-from pfp_rl.config import PFPConfig
-from pfp_rl.envs.highway import make_highway_env
+from pfp_rl import PFPConfig
+from pfp_rl.envs import make_highway_env
 
 
 def main(argv: list[str] | None = None) -> ReplayBuffer:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--scenario", default="highway", help="highway, merge, racetrack, intersection, roundabout")
+    parser.add_argument("--scenario", default="intersection",
+                        help="highway, merge, racetrack, intersection or roundabout (default intersection, "
+                        "which the shipped model was trained on)")
     parser.add_argument("--frames", type=int, default=200, help="frames to collect")
-    parser.add_argument("--preset", default="debug", help="model preset whose image size the views use")
+    parser.add_argument("--preset", default="cpu", help="model preset whose image size the views use (default cpu: "
+                        "the shipped model's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="data/expert_rb", help="where the replay buffer is saved")
     args = parser.parse_args(argv)

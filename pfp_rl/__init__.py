@@ -5,8 +5,7 @@ stays light (highway-env and matplotlib load only when a name that needs them is
 """
 from __future__ import annotations
 
-import importlib
-from typing import Any
+from pfp_rl.lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -38,16 +37,4 @@ _EXPORTS: dict[str, str] = {
 }
 
 __all__ = sorted(_EXPORTS)
-
-
-def __getattr__(name: str) -> Any:
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'pfp_rl' has no attribute {name!r}; public names: {__all__}")
-    module = importlib.import_module(_EXPORTS[name])
-    value = module if name == "metrics" else getattr(module, name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, modules=("metrics",))

@@ -10,8 +10,8 @@
     OUT/demo_summary.json                           the stage times and where everything is
 
 Datasets and a finished run already in ``OUT`` are reused, so a second call only redoes what is
-missing. The default size takes about 6-7 minutes on 2 CPU cores; ``quick=True`` is a one-minute
-smoke run on the debug preset.
+missing. The default size takes about 6 minutes on 2 CPU cores; ``quick=True`` is a smoke run of about
+12 s on the debug preset (README, "The demo").
 """
 from __future__ import annotations
 

@@ -86,3 +86,21 @@ def test_cli_drive_error_is_a_message(tmp_path):
            "--policy", "plan", "--checkpoint", str(missing), "--episodes", "1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 2 and str(missing) in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_leaving_the_road_is_counted_in_completion_and_does_not_end_the_episode():
+    from pfp_rl import keys
+    from pfp_rl.drive import _episode
+    from pfp_rl.envs.highway import make_highway_env
+    from pfp_rl.policies import with_init_tracker
+
+    env = with_init_tracker(make_highway_env("highway", image_size=(32, 32), seed=0, command="straight"))
+    limit = env.base_env.session.frame_limit
+    steer_right = lambda td: td.set(keys.ACTION, torch.tensor([0.0, 0.3]))  # noqa: E731 - off the lanes
+    result, frames = _episode(env, steer_right, policy="steer", episode=0, steps_cap=15, limit=limit, record=True)
+    env.close()
+    on_road = frames[3]  # highway-env's vehicle.on_road after each step
+    assert result.steps == 15 and not result.collision  # highway-env does not end it, and neither does drive
+    assert result.on_road == pytest.approx(sum(on_road) / 15) and not all(on_road) and on_road[0]
+    # completion stops at the first step off the road: the steps before it, over the time limit
+    assert result.completion == pytest.approx(on_road.index(False) / limit)

@@ -26,6 +26,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def subcommand_parsers() -> dict[str, argparse.ArgumentParser]:
+    """Each sub-command's parser by the name typed after ``pfp-rl`` (``eval``, not ``evaluate``)."""
+    subparsers = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(subparsers.choices)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -39,6 +39,23 @@ def positive_float(text: str) -> float:
     return _number(text, float, 0.0, True, "a number > 0")
 
 
+THREADS_HELP = "torch threads (default: torch's; 0 = torch's default); 1 is safest on a shared machine"
+
+
+def add_threads_argument(parser: argparse.ArgumentParser, *, default: int | None = None,
+                         help: str = THREADS_HELP) -> None:
+    """``--threads N`` (N >= 0, 0 = torch's default), for :func:`apply_threads` to set before any work."""
+    parser.add_argument("--threads", type=non_negative_int, default=default, metavar="N", help=help)
+
+
+def apply_threads(threads: int | None) -> None:
+    """``torch.set_num_threads(threads)``; None or 0 keep torch's default."""
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
 def writable_folder(path, option: str) -> Path:
     """``path`` as a folder this process can write (created if missing), checked before any long work.
 
@@ -74,4 +91,5 @@ def checked_device(text: str | None) -> str | None:
     return text
 
 
-__all__ = ["checked_device", "non_negative_int", "positive_float", "positive_int", "writable_folder"]
+__all__ = ["THREADS_HELP", "add_threads_argument", "apply_threads", "checked_device", "non_negative_int",
+           "positive_float", "positive_int", "writable_folder"]

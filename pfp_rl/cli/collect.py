@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from pfp_rl.cli.arguments import positive_float, positive_int, writable_folder
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_float, positive_int, writable_folder
 from pfp_rl.envs.scenarios import SCENARIOS, get_scenario
 
 
@@ -45,6 +45,8 @@ def add_parser(subparsers) -> None:
                    help="with --dagger: frames the policy drives before each take-over, uniform in [LO, HI]")
     p.add_argument("--expert-frames", type=positive_int, default=10,
                    help="with --dagger: frames the expert drives per take-over (default 10)")
+    add_threads_argument(p, help="torch threads of this process (default: torch's; 0 = torch's default); each "
+                                 "episode itself runs on one thread, --workers of them side by side")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
@@ -53,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.dagger import DaggerSettings
     from pfp_rl.data import collect_expert_data
 
+    apply_threads(args.threads)
     get_scenario(args.scenario)
     writable_folder(args.out, "--out")
     start = time.perf_counter()

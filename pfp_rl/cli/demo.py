@@ -1,25 +1,27 @@
 """``pfp-rl demo``: collect expert data, train the cpu preset briefly, evaluate, draw sampled futures.
 
-Takes about 8 minutes on 2 CPU cores (6-7 after the install) and ends by printing where the data, checkpoint, tables and
-pictures are. ``--quick`` is a one-minute smoke run on the debug preset.
+Takes about 6 minutes on 2 CPU cores (5.9 min measured) and ends by printing where the data, checkpoint,
+tables and pictures are. ``--quick`` is a smoke run of about 12 s on the debug preset (11-13 s measured with
+``--threads 1`` on one core, a training run on the other).
 """
 from __future__ import annotations
 
 import argparse
 
-from pfp_rl.cli.arguments import checked_device, positive_float, positive_int, writable_folder
+from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, positive_float, positive_int,
+                                  writable_folder)
 
 
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("demo", help="end to end: collect, train, evaluate, visualize",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="pfp_demo", help="output folder (default ./pfp_demo); reused if it exists")
-    p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about a minute)")
+    p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about 12 s)")
     p.add_argument("--train-minutes", type=positive_float, default=None, help="training time budget (default 5, quick 1)")
     p.add_argument("--workers", type=positive_int, default=2, help="collection worker processes (default 2)")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
-    p.add_argument("--threads", type=int, default=1,
-                   help="torch threads (default 1: robust on a shared machine; 0 = torch's default)")
+    add_threads_argument(p, default=1,
+                         help="torch threads (default 1: robust on a shared machine; 0 = torch's default)")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
     p.set_defaults(func=run)
 
@@ -27,8 +29,9 @@ def add_parser(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.demo import run_demo
 
+    apply_threads(args.threads)
     checked_device(args.device)
     writable_folder(args.out, "--out")
     run_demo(args.out, quick=args.quick, device=args.device, workers=args.workers,
-             train_minutes=args.train_minutes, progress=not args.no_progress, threads=args.threads or None)
+             train_minutes=args.train_minutes, progress=not args.no_progress, threads=None)  # set above
     return 0

@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pfp_rl.cli.arguments import positive_int, writable_folder
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_int, writable_folder
 from pfp_rl.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
 
@@ -36,6 +36,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--video", default=None, metavar="DIR", help="write GIFs of the first episodes here")
     p.add_argument("--video-episodes", type=positive_int, default=1, help="how many episodes to film")
     p.add_argument("--output", default=None, metavar="FILE", help="write the table (Markdown) and FILE.json")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 
@@ -44,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     from pfp_rl.cli.defaults import checkpoint_or_default
 
+    apply_threads(args.threads)
     if args.video:
         writable_folder(args.video, "--video")
     if args.output:

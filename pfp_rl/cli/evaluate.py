@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pfp_rl.cli.arguments import checked_device, positive_int, writable_folder
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, checked_device, positive_int, writable_folder
 
 
 def add_parser(subparsers) -> None:
@@ -25,6 +25,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--batch-size", type=positive_int, default=8)
     p.add_argument("--seed", type=int, default=1234, help="which windows are drawn")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 
@@ -41,6 +42,7 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.distributed import default_device
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
 
+    apply_threads(args.threads)
     args.device = checked_device(args.device)
     args.checkpoint = checkpoint_or_default(args.checkpoint)
     out = writable_folder(args.out if args.out else default_out(args.checkpoint), "--out")

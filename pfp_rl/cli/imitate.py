@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pfp_rl.cli.arguments import positive_float, positive_int, writable_folder
+
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_float, positive_int, writable_folder
 
 
 def add_parser(subparsers) -> None:
@@ -30,22 +31,19 @@ def add_parser(subparsers) -> None:
     p.add_argument("--batch-size", type=positive_int, default=None, help="windows per step (default: the preset's)")
     p.add_argument("--lr", type=positive_float, default=1e-3, help="Adam learning rate (default 1e-3)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    add_threads_argument(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from pfp_rl.checkpoint import load_model, save_checkpoint
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.cli.train import parse_overrides
     from pfp_rl.imitation import fit_control_head, with_new_control_head
 
+    apply_threads(args.threads)
     out = writable_folder(args.out, "--out")
-    if args.threads:
-        torch.set_num_threads(args.threads)
     checkpoint = checkpoint_or_default(args.checkpoint)
     model = load_model(checkpoint)
     if args.set:

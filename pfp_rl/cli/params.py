@@ -1,4 +1,8 @@
-"""``pfp-rl params``: parameter counts of each part, next to the paper's (appendix A)."""
+"""``pfp-rl params``: parameter counts of each part, next to the paper's (appendix A).
+
+Our counts are in the unit that fits the preset's total (M from a million on, else k), so the small
+presets do not print rows of ``0.00M``; the paper's are in millions.
+"""
 from __future__ import annotations
 
 import argparse
@@ -15,15 +19,43 @@ PAPER_COUNTS: dict[str, tuple[tuple[str, ...], float | None]] = {
     "decoders": (("decoders", "rigid_flow"), None),
     "control": (("control",), 0.7e6),
 }
+PAPER_TOTAL = 30.4e6
+
+Unit = tuple[str, float, int]
+"""(suffix, size, decimals) of a printed count."""
+UNITS: tuple[Unit, ...] = (("M", 1e6, 2), ("k", 1e3, 1), ("", 1.0, 0))
+"""Our counts' units, from the largest; a table uses the first whose size its total reaches."""
+PAPER_UNIT: Unit = ("M", 1e6, 1)
+"""The paper gives its counts in millions, to one decimal."""
+
+
+def count_unit(total: float) -> Unit:
+    """The unit of :data:`UNITS` for a table whose largest count is ``total``.
+
+    Examples:
+        >>> count_unit(6.3e6), count_unit(48_000), count_unit(12)
+        (('M', 1000000.0, 2), ('k', 1000.0, 1), ('', 1.0, 0))
+    """
+    return next((unit for unit in UNITS if total >= unit[1]), UNITS[-1])
+
+
+def format_count(count: float, unit: Unit) -> str:
+    """``count`` in ``unit``, e.g. ``format_count(1530, count_unit(48_000)) == '1.5k'``."""
+    suffix, size, decimals = unit
+    return f"{count / size:.{decimals}f}{suffix}"
 
 
 def params_table(preset: str) -> str:
+    """A Markdown table of the parameters of each part of ``preset``'s model beside the paper's."""
     counts = parameter_counts(build_model(PFPConfig.preset(preset)))
+    ours = {label: sum(counts.get(n, 0) for n in names) for label, (names, _) in PAPER_COUNTS.items()}
+    total = sum(counts.values())
+    unit = count_unit(total)
     lines = [f"| part ({preset} preset) | pfp_rl | paper |", "|---|---:|---:|"]
-    for label, (names, paper) in PAPER_COUNTS.items():
-        ours = sum(counts.get(n, 0) for n in names)
-        lines.append(f"| {label} | {ours / 1e6:.2f}M | {'-' if paper is None else f'{paper / 1e6:.1f}M'} |")
-    lines.append(f"| total | {sum(counts.values()) / 1e6:.2f}M | 30.4M |")
+    for label, (_, paper) in PAPER_COUNTS.items():
+        lines.append(f"| {label} | {format_count(ours[label], unit)} | "
+                     f"{'-' if paper is None else format_count(paper, PAPER_UNIT)} |")
+    lines.append(f"| total | {format_count(total, unit)} | {format_count(PAPER_TOTAL, PAPER_UNIT)} |")
     return "\n".join(lines)
 
 
@@ -33,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def add_parser(subparsers) -> None:
-    parser = subparsers.add_parser("params", help="parameter counts per part next to the paper's")
+    parser = subparsers.add_parser("params", help="parameter counts per part next to the paper's",
+                                   description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="paper", choices=PRESETS)
     parser.set_defaults(func=run)

@@ -1,7 +1,7 @@
 """``pfp-rl study``: reproduce the paper's tables on highway-env (collect, train every variant, evaluate).
 
 Examples:
-    pfp-rl study --quick                              # smoke test, ~2 min, writes runs/study-quick/RESULTS.md
+    pfp-rl study --quick                              # smoke test, about 40 s, writes runs/study-quick/RESULTS.md
     pfp-rl study                                      # the full cpu-preset study -> docs/RESULTS.md
     pfp-rl study --steps 200 --time-budget 3600       # a smaller budget; rerun the same command to resume
 """
@@ -11,7 +11,7 @@ import argparse
 import shlex
 import sys
 
-from pfp_rl.cli.arguments import non_negative_int, positive_float, positive_int
+from pfp_rl.cli.arguments import add_threads_argument, non_negative_int, positive_float, positive_int
 from pfp_rl.config import PRESETS
 
 
@@ -19,7 +19,7 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("study", help="the paper's tables on highway-env, beside the paper's numbers",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true",
-                   help="smoke test: debug preset, 2 short episodes per scenario, 4 steps (under ~2 min)")
+                   help="smoke test: debug preset, 2 short episodes per scenario, 4 steps (about 40 s)")
     p.add_argument("--out", default=None, help="study folder (default runs/study, --quick: runs/study-quick)")
     p.add_argument("--report", default=None,
                    help="Markdown report, JSON beside it (default docs/RESULTS.md, --quick: OUT/RESULTS.md)")
@@ -41,8 +41,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--jobs", type=positive_int, default=None,
                    help="variants trained at once, one process each with --threads torch threads "
                         "(default 2, --quick: 1)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads per process (default: torch's; 1 with --jobs > 1); use 1 on a busy machine")
+    add_threads_argument(p, help="torch threads per process (default: torch's, 1 with --jobs > 1; 0 = torch's "
+                                 "default); use 1 on a busy machine")
     p.add_argument("--no-ship", action="store_true",
                    help="do not copy the best checkpoints into pfp_rl/assets/ (default: ship them after a full "
                         "cpu-preset study)")
@@ -56,8 +56,8 @@ def settings_from_args(args: argparse.Namespace):
     changes = {k: v for k, v in dict(
         preset=args.preset, steps=args.steps, batch_size=args.batch_size, train_episodes=args.episodes,
         test_episodes=args.test_episodes, test_sequences=args.test_sequences, drive_episodes=args.drive_episodes,
-        planner_episodes=args.planner_episodes,
-        time_budget_s=args.time_budget, seed=args.seed, workers=args.workers, jobs=args.jobs, threads=args.threads,
+        planner_episodes=args.planner_episodes, time_budget_s=args.time_budget, seed=args.seed, workers=args.workers,
+        jobs=args.jobs, threads=args.threads or None,
         variants=tuple(args.variants) if args.variants else None,
     ).items() if v is not None}
     if args.quick:

@@ -13,7 +13,8 @@ import os
 import sys
 import typing
 
-from pfp_rl.cli.arguments import checked_device, non_negative_int, positive_float, positive_int, writable_folder
+from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, non_negative_int,
+                                  positive_float, positive_int, writable_folder)
 from pfp_rl.cli.errors import run_reporting_errors
 from pfp_rl.config import PRESETS, PFPConfig
 
@@ -117,8 +118,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop (with a checkpoint) after this many minutes of training")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch threads per process (default: torch's; 1 is safest on a shared machine)")
+    add_threads_argument(p, help="torch threads per process (default: torch's; 0 = torch's default); 1 is safest "
+                                 "on a shared machine")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     p.add_argument("--compile", action="store_true",
                    help="torch.compile the networks (opt-in: ~1.1x per step on CPU after minutes of compiling)")
@@ -130,10 +131,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.train import train
 
-    if args.threads:
-        import torch
-
-        torch.set_num_threads(args.threads)
+    apply_threads(args.threads)
     config = build_config(args)
     checked_device(args.device)
     writable_folder(args.out, "--out")

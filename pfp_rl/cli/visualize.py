@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import argparse
 
-from pfp_rl.cli.arguments import checked_device, positive_int, writable_folder
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, checked_device, positive_int, writable_folder
 from pfp_rl.cli.evaluate import default_out
 
 
@@ -26,6 +26,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--no-baseline", action="store_true",
                    help="leave out the row of the constant-motion baseline's future segmentation")
     p.add_argument("--device", default=None)
+    add_threads_argument(p)
     p.set_defaults(func=run)
 
 
@@ -36,6 +37,7 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.sources import fixed_batches
     from pfp_rl.visualize import visualize
 
+    apply_threads(args.threads)
     args.device = checked_device(args.device)
     args.checkpoint = checkpoint_or_default(args.checkpoint)
     out = writable_folder(args.out if args.out else default_out(args.checkpoint, "pictures"), "--out")
