@@ -7,6 +7,9 @@ better of the two counts). FLOPs are counted with ``torch.utils.flop_counter.Flo
 (matmuls and convolutions, forward and backward), so FLOP/s of the step and of the peaks compare
 like with like. Goal of issue 7: the step at >= 50% of the conv peak. ``--compile`` adds the step
 with :func:`pfp_rl.compile.compile_model` (its compilation time is reported, not timed as a step).
+As in the recipe, a preset that pre-trains perception steps with it frozen; ``perception_forward`` times
+the frozen perception's forward pass on the step's frames, the most a cache of its features could save
+(issue 11), reported as its share of the step.
 
     python benchmarks/train_step.py                 # cpu preset, 7 repeats
     python benchmarks/train_step.py --compile       # + torch.compile (minutes of compiling on CPU)
@@ -37,6 +40,7 @@ from benchmarks.common import (  # noqa: E402
     repeats_of,
     write_json,
 )
+from pfp_rl import keys  # noqa: E402
 from pfp_rl.compile import compile_model  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.losses import PFPLoss  # noqa: E402
@@ -48,10 +52,12 @@ def make_step(config: PFPConfig, batch_size: int, *, compiled: bool = False) -> 
     """A closure running one full optimisation step on a fixed random batch (``compiled``: torch.compile'd networks)."""
     torch.manual_seed(config.train.seed)
     model = build_model(config)
+    if config.train.pretrain_steps > 0:  # the recipe trains on a frozen, pre-trained perception
+        model.freeze_perception()
     if compiled:
         compile_model(model)
     loss_fn = PFPLoss.from_config(model, config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.train.lr)
+    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=config.train.lr)
     batch = random_batch(config, batch_size)
 
     def step() -> None:
@@ -62,6 +68,18 @@ def make_step(config: PFPConfig, batch_size: int, *, compiled: bool = False) -> 
         optimizer.step()
 
     return step, model
+
+
+def make_perception_forward(config: PFPConfig, model: nn.Module, batch_size: int) -> Callable[[], Any]:
+    """A closure running the perception encoder's forward pass, without gradients, on a batch's S frames."""
+    pixels = random_batch(config, batch_size)[keys.PIXELS]
+    perception = model.parts["perception"]
+
+    def forward() -> None:
+        with torch.no_grad():
+            perception(pixels)
+
+    return forward
 
 
 def dominant_conv_shape(step: Callable[[], Any], model: nn.Module) -> dict[str, int]:
@@ -107,6 +125,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "matmul_peak": matmul_peak_fn(mm_size),
         "conv_peak": conv_peak_fn(**conv),
         "conv_peak_channels_last": conv_peak_fn(**conv, channels_last=True),
+        "perception_forward": make_perception_forward(config, model, batch_size),
     }
     flops = {name: count_flops(fn) for name, fn in candidates.items() if name != "train_step"}
     flops["train_step"] = step_flops
@@ -135,6 +154,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "matmul_peak_flop_per_s": rate["matmul_peak"],
         "conv_peak_flop_per_s": conv_peak,
         "compile_s": compile_s,
+        "perception_forward_of_step": timings["perception_forward"].median / timings["train_step"].median,
     }
     rows = []
     for name in candidates:
@@ -154,6 +174,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         f"Training step, preset {args.preset!r}, batch {batch_size}, {repeats} repeats (medians); conv peak shape {conv}",
         rows, ["candidate", "ms", "iqr_ms", "seq/s", "GFLOP", "GFLOP/s", "of_matmul_peak", "of_conv_peak"],
     )
+    print(f"\nperception forward / training step: {results['perception_forward_of_step']:.2f} "
+          "(the most a cache of the frozen perception's features could save)")
     path = write_json(args.out, benchmark="train_step", args=args, results=results)
     print(f"\nwrote {path}")
     return results
