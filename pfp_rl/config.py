@@ -16,6 +16,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
+from pfp_rl.presets import PRESET_PARTS
+
 TemporalModelName = Literal["temporal_block", "res3d", "convgru", "s3d", "static"]
 TEMPORAL_MODELS: tuple[str, ...] = ("temporal_block", "res3d", "convgru", "s3d", "static")
 # Appendix A.3: which 3D convolutions a Temporal Block has and whether it pools global context.
@@ -26,7 +28,7 @@ TEMPORAL_BLOCK_ABLATIONS: dict[str, dict[str, bool]] = {
     "iv": dict(horizontal_motion=True, vertical_motion=True, global_context=False),
     "v": dict(horizontal_motion=True, vertical_motion=True, global_context=True),
 }
-PRESETS: tuple[str, ...] = ("debug", "cpu", "paper")
+PRESETS: tuple[str, ...] = tuple(PRESET_PARTS)
 
 
 def _check(condition: bool, message: str) -> None:
@@ -381,11 +383,9 @@ class PFPConfig:
     @staticmethod
     def preset(name: str) -> PFPConfig:
         """The ``debug`` (tiny, tests), ``cpu`` (2 CPU cores, 64x64) or ``paper`` config."""
-        from pfp_rl.presets import PRESET_FACTORIES
-
-        if name not in PRESET_FACTORIES:
+        if name not in PRESET_PARTS:
             raise ValueError(f"Unknown preset {name!r}; expected one of {PRESETS}.")
-        return PRESET_FACTORIES[name]()
+        return PFPConfig(name=name).replace(**PRESET_PARTS[name])
 
     def replace(self, **parts: dict[str, Any] | Any) -> PFPConfig:
         """A copy with some fields changed: ``cfg.replace(dynamics={"model": "s3d"})``."""

@@ -42,7 +42,6 @@ from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario, make_gym_env, time_limit_frames
 from pfp_rl.reserved_storage import ReservedMemmapStorage, reserve_files
-from pfp_rl.sampling import SequenceSampler, SequenceWindowSampler, balancing_weights
 
 MANIFEST = "manifest.json"
 STORAGE = "storage"
@@ -388,6 +387,6 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
 
 
 __all__ = [
-    "DatasetLock", "episode_checksum", "read_manifest", "SequenceSampler", "SequenceWindowSampler", "balancing_weights", "collect_episode",
+    "DatasetLock", "episode_checksum", "read_manifest", "collect_episode",
     "collect_expert_data", "load_expert_data",
 ]

@@ -1,78 +1,58 @@
 """The presets of :meth:`pfp_rl.config.PFPConfig.preset`: ``debug`` (tiny, for tests), ``cpu``
-(trainable on 2 CPU cores at 64x64) and ``paper`` (the paper's sizes, appendix A.2)."""
+(trainable on 2 CPU cores at 64x64) and ``paper`` (the paper's sizes, appendix A.2).
+
+Each preset is data: per config part, the fields that differ from that part's defaults. This module
+imports nothing of pfp_rl, so :mod:`pfp_rl.config` reads it without an import cycle.
+"""
 from __future__ import annotations
 
-from pfp_rl.config import (
-    PRESETS,
-    ControlConfig,
-    DataConfig,
-    DecoderConfig,
-    DistributionConfig,
-    DynamicsConfig,
-    FutureConfig,
-    PerceptionConfig,
-    PFPConfig,
-    TrainConfig,
-)
-
+from typing import Any
 
 EGO_CLASS = 4
 """The ego's class in ``pfp_rl.envs.bev.CLASSES`` (not imported: presets load without highway-env)."""
 
-
-def _debug() -> PFPConfig:
-    return PFPConfig(
-        name="debug",
-        data=DataConfig(image_size=(32, 32), past_frames=3, future_frames=4, control_horizon=3),
-        perception=PerceptionConfig(stage_channels=(8, 16), out_channels=16, motion_channels=4),
-        dynamics=DynamicsConfig(channels=(12, 16), residual_convs=1),
-        distribution=DistributionConfig(latent_dim=4, channels=(8, 8)),
-        future=FutureConfig(layers=2, residual_convs=1),
-        decoder=DecoderConfig(channels=(8, 8, 4)),
-        control=ControlConfig(conv_channels=(8, 8), trunk=(32,), branch=(16,)),
-        train=TrainConfig(batch_size=2, steps=4, eval_every=2, checkpoint_every=2, log_every=1),
-    )
-
-
-def _cpu() -> PFPConfig:
-    return PFPConfig(
-        name="cpu",
-        data=DataConfig(image_size=(64, 64), past_frames=5, future_frames=10, control_horizon=5),
-        perception=PerceptionConfig(stage_channels=(16, 32, 64), out_channels=64, motion_channels=16),
-        dynamics=DynamicsConfig(channels=(32, 36, 40, 44), residual_convs=1),
-        distribution=DistributionConfig(latent_dim=16, channels=(32, 32)),
-        future=FutureConfig(layers=3, residual_convs=1),
+PRESET_PARTS: dict[str, dict[str, dict[str, Any]]] = {
+    "debug": dict(
+        data=dict(image_size=(32, 32), past_frames=3, future_frames=4, control_horizon=3),
+        perception=dict(stage_channels=(8, 16), out_channels=16, motion_channels=4),
+        dynamics=dict(channels=(12, 16), residual_convs=1),
+        distribution=dict(latent_dim=4, channels=(8, 8)),
+        future=dict(layers=2, residual_convs=1),
+        decoder=dict(channels=(8, 8, 4)),
+        control=dict(conv_channels=(8, 8), trunk=(32,), branch=(16,)),
+        train=dict(batch_size=2, steps=4, eval_every=2, checkpoint_every=2, log_every=1),
+    ),
+    "cpu": dict(
+        data=dict(image_size=(64, 64), past_frames=5, future_frames=10, control_horizon=5),
+        perception=dict(stage_channels=(16, 32, 64), out_channels=64, motion_channels=16),
+        dynamics=dict(channels=(32, 36, 40, 44), residual_convs=1),
+        distribution=dict(latent_dim=16, channels=(32, 32)),
+        future=dict(layers=3, residual_convs=1),
         # The recipe of issue 11 (docs/LEARNING.md has each choice's A/B): the future is the present frame's
         # own prediction (heads on the finer stage-1 features) warped along the predicted flow, which adds
         # the ego's rigid motion, and corrected from g; the ego (class 4 of pfp_rl.envs.bev.CLASSES) is pinned.
-        decoder=DecoderConfig(channels=(16, 16, 8), present_path="warp", pinned_class=EGO_CLASS, present_stage=1,
-                              rigid_flow=True),
+        decoder=dict(channels=(16, 16, 8), present_path="warp", pinned_class=EGO_CLASS, present_stage=1,
+                     rigid_flow=True),
         # Control in the units of the expert data (speed 6.3 +- 2.6 m/s, steering std 0.2 rad, measured on
         # the intersection + roundabout training sets), its gradient kept out of the shared trunk.
-        control=ControlConfig(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16), speed_offset=6.3,
-                              speed_scale=2.6, steering_scale=0.2, detach_dynamics=True),
+        control=dict(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16), speed_offset=6.3,
+                     speed_scale=2.6, steering_scale=0.2, detach_dynamics=True),
         # A CPU budget of an hour, not the paper's 200k steps: lr 1e-3, and 2000 single-frame pre-training
         # steps, where the held-out single-frame mIoU of the stage-1 heads stops rising (0.90 at 1500, 0.92
         # at 2750; docs/LEARNING.md).
-        train=TrainConfig(lr=1e-3, batch_size=8, steps=4000, pretrain_steps=2000, eval_every=250,
-                          checkpoint_every=250, log_every=25),
-    )
+        train=dict(lr=1e-3, batch_size=8, steps=4000, pretrain_steps=2000, eval_every=250, checkpoint_every=250,
+                   log_every=25),
+    ),
+    "paper": dict(
+        data=dict(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),
+        perception=dict(stage_channels=(64, 128, 256), blocks_per_stage=2, out_channels=128, motion_channels=32),
+        dynamics=dict(channels=(80, 88, 96, 104), residual_convs=4),
+        distribution=dict(latent_dim=16, channels=(52, 52)),
+        future=dict(layers=5, residual_convs=3),
+        decoder=dict(channels=(32, 32, 16)),
+        train=dict(batch_size=4, steps=200_000, eval_every=5000, checkpoint_every=5000, log_every=100),
+    ),
+}
+"""Per preset, per config part, the fields that differ from the part's defaults."""
 
-
-def _paper() -> PFPConfig:
-    return PFPConfig(
-        name="paper",
-        data=DataConfig(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),
-        perception=PerceptionConfig(stage_channels=(64, 128, 256), blocks_per_stage=2, out_channels=128,
-                                    motion_channels=32),
-        dynamics=DynamicsConfig(channels=(80, 88, 96, 104), residual_convs=4),
-        distribution=DistributionConfig(latent_dim=16, channels=(52, 52)),
-        future=FutureConfig(layers=5, residual_convs=3),
-        decoder=DecoderConfig(channels=(32, 32, 16)),
-        control=ControlConfig(),
-        train=TrainConfig(batch_size=4, steps=200_000, eval_every=5000, checkpoint_every=5000, log_every=100),
-    )
-
-
-PRESET_FACTORIES = {"debug": _debug, "cpu": _cpu, "paper": _paper}
-assert tuple(PRESET_FACTORIES) == PRESETS, PRESETS
+__all__ = ["EGO_CLASS", "PRESET_PARTS"]

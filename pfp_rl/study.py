@@ -42,7 +42,6 @@ import os
 import shutil
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -51,134 +50,22 @@ import torch
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.machine import machine_info
+import pfp_rl.study_settings as study_settings
+from pfp_rl.study_settings import (
+    DEFAULT_CHECKPOINTS,
+    STUDY_SCENARIOS,
+    TEST_SEED_OFFSET,
+    StudySettings,
+    finite,
+    log,
+    write_json,
+)
 from pfp_rl.study_variants import Variant, study_variants
 
 __all__ = [
     "STUDY_SCENARIOS", "Variant", "StudySettings", "study_variants", "run_study", "load_results",
     "DEFAULT_CHECKPOINTS", "default_checkpoint",
 ]
-
-STUDY_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout", "highway")
-AMBIGUOUS_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout")
-"""Scenarios whose futures branch (routes at junctions): the positives of the entropy AUROC."""
-TEST_SEED_OFFSET = 100_000
-DRIVE_SEED_OFFSET = 200_000
-DEFAULT_CHECKPOINTS: dict[str, str] = {"model": "cpu.pt", "planner": "cpu_planner.pt"}
-"""Files under ``pfp_rl/assets/`` that a full cpu-preset study writes: the best probabilistic model
-(by M_perception) and the action-conditioned model the planner needs."""
-ASSETS = Path(__file__).resolve().parent / "assets"
-
-@dataclass(frozen=True)
-class StudySettings:
-    """The study's budget: preset, data sizes, training steps, evaluation and driving sizes."""
-
-    preset: str = "cpu"
-    steps: int = 500
-    """Training steps per variant."""
-    batch_size: int | None = None
-    """Sequences per training step (default: the preset's)."""
-    train_episodes: int = 40
-    """Expert episodes per scenario in the training set."""
-    test_episodes: int = 12
-    """Expert episodes per scenario in the test set (seeds start at seed + TEST_SEED_OFFSET)."""
-    test_sequences: int = 64
-    """Fixed test windows per scenario."""
-    eval_batch_size: int = 16
-    num_samples: int = 4
-    """Latent samples per test window (best-of-N, DDM)."""
-    duration: float | None = None
-    """Episode time limit of collection in seconds (default: each scenario's)."""
-    drive_episodes: int = 3
-    """Closed-loop episodes per scenario of the expert and the imitation policy."""
-    planner_episodes: int = 2
-    """Closed-loop episodes per scenario of the planner (about 1 s per decision on 2 CPU cores)."""
-    drive_max_steps: int | None = None
-    planner_candidates: int = 32
-    planner_top_k: int = 4
-    planner_optim_steps: int = 2
-    seed: int = 0
-    workers: int = 2
-    """Collection processes."""
-    jobs: int = 2
-    """Variants trained at the same time, each in its own process (with ``threads`` torch threads)."""
-    threads: int | None = None
-    """torch threads per process (default: torch's; 1 when ``jobs > 1``). On a busy machine use 1:
-    with two threads per process, an oversubscribed CPU made evaluation 8x slower here."""
-    time_budget_s: float | None = None
-    """Stop starting (and cut, with a checkpoint) training once this invocation has run this long."""
-    ship_default: bool = False
-    """Copy the best checkpoints into ``pfp_rl/assets/`` (only for a full cpu-preset study)."""
-    variants: tuple[str, ...] | None = None
-    """Only these variant names (default: all)."""
-    quick: bool = False
-
-    def __post_init__(self) -> None:
-        known = {v.name for v in study_variants()}
-        unknown = sorted(set(self.variants or ()) - known)
-        if unknown:
-            raise ValueError(f"Unknown study variants {unknown}; expected some of {sorted(known)}.")
-        for name in ("steps", "train_episodes", "test_episodes", "test_sequences", "eval_batch_size",
-                     "drive_episodes", "planner_episodes", "workers", "jobs"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"StudySettings.{name} must be >= 1, got {getattr(self, name)}.")
-        if self.num_samples < 2:
-            raise ValueError(f"StudySettings.num_samples must be >= 2 (DDM compares samples), got {self.num_samples}.")
-        if self.ship_default and self.preset != "cpu":
-            raise ValueError(f"ship_default ships cpu-preset checkpoints; got preset={self.preset!r}.")
-
-    @staticmethod
-    def smoke(**changes: Any) -> StudySettings:
-        """A smoke test: debug preset, one or two short episodes per scenario, a few steps."""
-        base = dict(preset="debug", steps=4, train_episodes=2, test_episodes=1, test_sequences=4,
-                    eval_batch_size=4, num_samples=2, duration=4.0, drive_episodes=1, planner_episodes=1,
-                    drive_max_steps=4, jobs=1,
-                    planner_candidates=8, planner_top_k=2, planner_optim_steps=1, workers=1, threads=1, quick=True)
-        return StudySettings(**{**base, **changes})
-
-    def base_config(self) -> PFPConfig:
-        cfg = PFPConfig.preset(self.preset)
-        every = max(1, self.steps // 4)
-        # Held-out losses once, at the end (the report's numbers come from pfp_rl.evaluate).
-        train = {"steps": self.steps, "seed": self.seed, "eval_every": self.steps,
-                 "checkpoint_every": max(1, min(every, 100)), "log_every": max(1, min(every, 25))}
-        if self.batch_size is not None:
-            train["batch_size"] = self.batch_size
-        return cfg.replace(train=train)
-
-    def selected(self) -> list[Variant]:
-        variants = study_variants()
-        return [v for v in variants if self.variants is None or v.name in self.variants]
-
-
-def _log(message: str) -> None:
-    print(f"[study {time.strftime('%H:%M:%S')}] {message}", flush=True)
-
-
-def _write_json(path: Path, payload: Any) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, default=_json_default, allow_nan=False))
-    os.replace(tmp, path)
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, torch.Tensor):
-        return value.tolist()
-    if isinstance(value, Path):
-        return str(value)
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
-
-
-def _finite(value: Any) -> Any:
-    """NaN/inf -> None, recursively (strict JSON)."""
-    if isinstance(value, float):
-        return value if value == value and abs(value) != float("inf") else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    return value
-
 
 # Data ------------------------------------------------------------------------------------------
 
@@ -193,7 +80,7 @@ def _collect(path: Path, scenario: str, episodes: int, *, seed: int, settings: S
         _, manifest = load_expert_data(path)
         if manifest["episodes"] >= episodes:
             return manifest
-        _log(f"  {path}: {manifest['episodes']}/{episodes} episodes, continuing")
+        log(f"  {path}: {manifest['episodes']}/{episodes} episodes, continuing")
         return collect_expert_data(path, scenario, episodes - manifest["episodes"], **kwargs)[1]
     if path.exists():  # killed before its first episode was written: nothing to keep
         shutil.rmtree(path)
@@ -211,7 +98,7 @@ def prepare_data(settings: StudySettings, root: Path, config: PFPConfig) -> dict
             start = time.monotonic()
             manifest = _collect(root / split / scenario, scenario, episodes, seed=seed, settings=settings,
                                 image_size=tuple(config.data.image_size))
-            _log(f"  {split}/{scenario}: {manifest['episodes']} episodes, {manifest['frames']} frames, seeds "
+            log(f"  {split}/{scenario}: {manifest['episodes']} episodes, {manifest['frames']} frames, seeds "
                  f"{min(manifest['seeds'])}..{max(manifest['seeds'])} ({time.monotonic() - start:.0f} s)")
             out[split][scenario] = {k: manifest[k] for k in ("episodes", "frames", "seeds", "metres_per_pixel",
                                                                "frame_rate", "image_size")}
@@ -314,7 +201,7 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
     evaluation = evaluate(model, all_batches, num_samples=settings.num_samples)
     entropy = entropy_records(model, batches) if config.distribution.probabilistic else []
     eval_s = time.monotonic() - start
-    return _finite({
+    return finite({
         "variant": variant.name, "label": variant.label, "overrides": variant.overrides,
         "config": config.to_dict(), "parameters": sum(parameter_counts(model).values()),
         "train": {k: summary.get(k) for k in ("step", "stopped", "losses", "eval", "seconds")},
@@ -331,7 +218,7 @@ def default_checkpoint(role: str = "model") -> Path:
     """The checkpoint a full cpu-preset study shipped in ``pfp_rl/assets/`` ("model" or "planner")."""
     if role not in DEFAULT_CHECKPOINTS:
         raise ValueError(f"Unknown default checkpoint {role!r}; expected one of {tuple(DEFAULT_CHECKPOINTS)}.")
-    path = ASSETS / DEFAULT_CHECKPOINTS[role]
+    path = study_settings.ASSETS / DEFAULT_CHECKPOINTS[role]  # looked up at call time (tests move ASSETS)
     if not path.is_file():
         raise FileNotFoundError(
             f"No default {role} checkpoint at {path}: this install ships none. Pass --checkpoint CKPT, or write "
@@ -372,7 +259,7 @@ def _variant_job(name: str, settings: StudySettings, out: str, deadline: float |
     if left is not None and left <= 0:
         return name, "budget", None
     if settings.jobs > 1:
-        _log(f"{name}: training {settings.steps} steps, then evaluating")
+        log(f"{name}: training {settings.steps} steps, then evaluating")
     variant = next(v for v in study_variants() if v.name == name)
     run_dir = out_path / "runs" / name
     try:
@@ -385,7 +272,7 @@ def _variant_job(name: str, settings: StudySettings, out: str, deadline: float |
         return name, f"{type(err).__name__}: {err}", None
     if record is None:
         return name, "cut", None
-    _write_json(run_dir / "done.json", record)
+    write_json(run_dir / "done.json", record)
     return name, "done", record
 
 
@@ -416,7 +303,7 @@ def _write_report(out: Path, report: Path, *, partial: bool, notes: list[str]) -
     results["study"]["notes"] = notes
     report.parent.mkdir(parents=True, exist_ok=True)
     report.write_text(render_report(results, partial=partial, report_dir=str(report.parent)))
-    _write_json(report.with_suffix(".json"), _finite(results_json(results, partial=partial)))
+    write_json(report.with_suffix(".json"), finite(results_json(results, partial=partial)))
 
 
 def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | None = None,
@@ -438,28 +325,28 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         torch.set_num_threads(settings.threads)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     if load > 1 and torch.get_num_threads() > 1:
-        _log(f"warning: the machine is busy (load average {load:.1f}); with {torch.get_num_threads()} torch threads "
+        log(f"warning: the machine is busy (load average {load:.1f}); with {torch.get_num_threads()} torch threads "
              "per process an oversubscribed CPU slows training and evaluation several-fold: consider --threads 1")
     base = settings.base_config()
     variants = settings.selected()
     meta_path = out / "study.json"
     meta = json.loads(meta_path.read_text()) if meta_path.exists() else {"invocations": []}
     if meta.get("settings") and meta["settings"] != _settings_dict(settings, ignore_budget=True):
-        _log("warning: this folder was started with other settings; finished variants keep theirs")
+        log("warning: this folder was started with other settings; finished variants keep theirs")
     invocation = {"command": command or " ".join(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
                   "machine": machine_info(), "seconds": None}
     meta.update(settings=_settings_dict(settings, ignore_budget=True), preset=settings.preset, quick=settings.quick,
                 variants=[v.name for v in variants])
     meta["invocations"].append(invocation)
-    _write_json(meta_path, meta)
+    write_json(meta_path, meta)
     notes: list[str] = []
 
     def save_meta() -> None:
         invocation["seconds"] = time.monotonic() - start
-        _write_json(meta_path, meta)
+        write_json(meta_path, meta)
 
-    _log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
-    _log("collecting expert data (train seeds from {0}, test seeds from {1})".format(
+    log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
+    log("collecting expert data (train seeds from {0}, test seeds from {1})".format(
         settings.seed, settings.seed + TEST_SEED_OFFSET))
     data_start = time.monotonic()
     meta["data"] = prepare_data(settings, out / "data", base)
@@ -468,7 +355,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
     meta["test_windows"] = {s: sum(b.shape[0] for b in bs) for s, bs in batches.items()}
     save_meta()
     if base.train.pretrain_steps and not (out / "perception").exists():
-        _log(f"pre-training the perception once for every variant ({base.train.pretrain_steps} steps)")
+        log(f"pre-training the perception once for every variant ({base.train.pretrain_steps} steps)")
     shared_perception(settings, data_root=out / "data", out=out)
 
     spent = time.monotonic() - start
@@ -476,7 +363,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
     todo = []
     for i, variant in enumerate(variants, 1):
         if (out / "runs" / variant.name / "done.json").exists():
-            _log(f"[{i}/{len(variants)}] {variant.name}: done, skipped")
+            log(f"[{i}/{len(variants)}] {variant.name}: done, skipped")
         else:
             todo.append(variant)
     partial = False
@@ -489,14 +376,14 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
             notes.append({"budget": f"The time budget of {settings.time_budget_s} s ran out before {name} started.",
                           "cut": f"{name} was cut by the time budget; rerun the same command to resume it."}
                          .get(status, f"{name} failed: {status}"))
-            _log(notes[-1])
+            log(notes[-1])
             return
         seconds = record["seconds"]["train"] + record["seconds"]["eval"]  # not the wait in a worker queue
         finished_times.append(seconds)
         remaining = sum(1 for v in variants if not (out / "runs" / v.name / "done.json").exists())
         eta = sum(finished_times) / len(finished_times) * remaining / settings.jobs
         m = m_perception_of(record)
-        _log(f"{name}: done in {seconds:.0f} s (train {record['seconds']['train']:.0f} s, eval "
+        log(f"{name}: done in {seconds:.0f} s (train {record['seconds']['train']:.0f} s, eval "
              f"{record['seconds']['eval']:.0f} s); M_perception {'-' if m is None else f'{m:+.1f}%'}; "
              f"{remaining} to go, ~{eta / 60:.0f} min")
         save_meta()
@@ -504,7 +391,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
 
     if settings.jobs == 1:
         for variant in todo:
-            _log(f"{variant.name}: training {settings.steps} steps, then evaluating")
+            log(f"{variant.name}: training {settings.steps} steps, then evaluating")
             v_start = time.monotonic()
             name, status, record = _variant_job(variant.name, settings, str(out), deadline, batches)
             finished(name, status, record, time.monotonic() - v_start)
@@ -514,7 +401,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         import concurrent.futures
         import multiprocessing
 
-        _log(f"{len(todo)} variants to train, {settings.jobs} at a time ({settings.threads or 1} torch thread(s) each)")
+        log(f"{len(todo)} variants to train, {settings.jobs} at a time ({settings.threads or 1} torch thread(s) each)")
         pool = concurrent.futures.ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
         with pool:
             started = {}
@@ -532,18 +419,18 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
             run_driving(settings, out, done)
         except Exception as err:  # noqa: BLE001 - keep the tables even if driving breaks
             notes.append(f"Closed-loop driving failed: {type(err).__name__}: {err}")
-            _log(notes[-1])
+            log(notes[-1])
         try:
             meta["figures"] = make_figures(report.parent, done, batches)
         except Exception as err:  # noqa: BLE001
             notes.append(f"Figures failed: {type(err).__name__}: {err}")
-            _log(notes[-1])
+            log(notes[-1])
         if settings.ship_default:
             meta["shipped"] = ship_checkpoints(done)
     partial = partial or bool(missing)
     save_meta()
     _write_report(out, report, partial=partial, notes=notes)
-    _log(f"{'PARTIAL ' if partial else ''}report: {report} (+ {report.with_suffix('.json').name}); "
+    log(f"{'PARTIAL ' if partial else ''}report: {report} (+ {report.with_suffix('.json').name}); "
          f"{time.monotonic() - start:.0f} s this invocation")
     return load_results(out)
 

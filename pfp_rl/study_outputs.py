@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import pfp_rl.study as study
-from pfp_rl.study import DRIVE_SEED_OFFSET, STUDY_SCENARIOS, StudySettings, _finite, _log, _write_json
+import pfp_rl.study_settings as study
+from pfp_rl.study_settings import DRIVE_SEED_OFFSET, STUDY_SCENARIOS, StudySettings, finite, log, write_json
 
 __all__ = ["best_imitation", "best_model", "make_figures", "m_perception_of", "run_driving", "ship_checkpoints"]
 
@@ -63,7 +63,7 @@ def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> di
             continue
         start = time.monotonic()
         episodes = settings.planner_episodes if policy == "plan" else settings.drive_episodes
-        _log(f"driving: {policy}{f' ({variant})' if variant else ''}, {episodes} episode(s) per scenario")
+        log(f"driving: {policy}{f' ({variant})' if variant else ''}, {episodes} episode(s) per scenario")
         checkpoint = done[variant]["checkpoint"] if variant else None
         planner_kwargs = {}
         if policy == "plan":
@@ -75,9 +75,9 @@ def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> di
                          seed=settings.seed + DRIVE_SEED_OFFSET, max_steps=settings.drive_max_steps,
                          image_size=tuple(settings.base_config().data.image_size), **planner_kwargs)
             per_scenario[scenario] = {"summary": summarize(runs), "episodes": [dataclasses.asdict(e) for e in runs]}
-        results[policy] = _finite({"policy": policy, "variant": variant, "scenarios": per_scenario,
+        results[policy] = finite({"policy": policy, "variant": variant, "scenarios": per_scenario,
                                    "seconds": time.monotonic() - start})
-        _write_json(path, results[policy])
+        write_json(path, results[policy])
     return results
 
 
@@ -95,7 +95,7 @@ def ship_checkpoints(done: dict[str, dict]) -> dict[str, str]:
                         extra={"study_variant": variant})
         path.chmod(0o644)  # save_checkpoint's temporary file is private (0600); package data must be readable
         shipped[role] = f"pfp_rl/assets/{path.name} ({variant}, {path.stat().st_size / 1e6:.1f} MB)"
-        _log(f"shipped {shipped[role]}")
+        log(f"shipped {shipped[role]}")
     return shipped
 
 
@@ -119,7 +119,7 @@ def make_figures(report_dir: Path, done: dict[str, dict], batches: dict[str, lis
     chosen = torch.cat([windows[i] for i in order])
     out_dir = report_dir / "figures" / "study_intersection"
     paths = visualize(model, [chosen], out_dir, sequences=len(order), num_samples=num_samples)
-    _log(f"figures: {variant}, intersection windows with sample diversity "
+    log(f"figures: {variant}, intersection windows with sample diversity "
          f"{', '.join(f'{scores[i]:.3f}' for i in order)} -> {out_dir}")
     return [{"path": str(p), "variant": variant, "sample_diversity": scores[i], "num_samples": num_samples}
             for p, i in zip(paths, order)]

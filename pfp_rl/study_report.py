@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pfp_rl.study import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
+from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study_tables import build_tables, format_number, format_percent
 from pfp_rl.study_variants import study_variants
 

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from pfp_rl.baselines import BASELINE_LABELS
-from pfp_rl.study import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
+from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study_variants import (
     ABLATION_LABELS,
     COMPARED_MODELS,

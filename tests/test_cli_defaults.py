@@ -6,6 +6,7 @@ import json
 import pytest
 
 import pfp_rl.study
+import pfp_rl.study_settings
 from pfp_rl.checkpoint import save_checkpoint
 from pfp_rl.cli import main
 from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
@@ -20,7 +21,7 @@ def shipped(tmp_path, monkeypatch):
     assets = tmp_path / "assets"
     assets.mkdir()
     save_checkpoint(assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"], model=build_model("debug"), rng=False)
-    monkeypatch.setattr(pfp_rl.study, "ASSETS", assets)
+    monkeypatch.setattr(pfp_rl.study_settings, "ASSETS", assets)
     return assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"]
 
 
@@ -30,7 +31,7 @@ def test_an_explicit_checkpoint_wins(shipped):
 
 
 def test_no_shipped_checkpoint_says_what_to_pass(tmp_path, monkeypatch):
-    monkeypatch.setattr(pfp_rl.study, "ASSETS", tmp_path)
+    monkeypatch.setattr(pfp_rl.study_settings, "ASSETS", tmp_path)
     with pytest.raises(FileNotFoundError, match="Pass --checkpoint CKPT"):
         checkpoint_or_default(None, "planner")
 
