@@ -205,7 +205,7 @@ def _open_storage(path: Path, capacity: int, frames: int) -> ReservedMemmapStora
     if frames:
         _check_files(path / STORAGE)  # before loading: opening a memmap extends a short file with zeros
         storage.loads(path / STORAGE)
-        storage._len = frames  # the manifest is authoritative: drop a half-written last episode
+        storage.forget_after(frames)  # the manifest is authoritative: drop a half-written last episode
     return storage
 
 

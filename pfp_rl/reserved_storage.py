@@ -44,3 +44,12 @@ class ReservedMemmapStorage(LazyMemmapStorage):
     def _init(self, data) -> None:  # torchrl's hook: the memmap files are created here, before the first write
         super()._init(data)
         reserve_files(self.scratch_dir)
+
+    def forget_after(self, length: int) -> None:
+        """Count only the first ``length`` rows (rows written after the last manifest, by a run that was then
+        killed, are dropped); the files are not touched. torchrl has no public setter for the length, so
+        this one place sets its private ``_len``."""
+        if not 0 <= length <= len(self):
+            raise ValueError(f"The storage at {str(self.scratch_dir)!r} holds {len(self)} rows, not the {length} "
+                             "expected of it: its files do not hold what was written. Re-collect it.")
+        self._len = length

@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 
 import pfp_rl.data as data
 from pfp_rl import keys
@@ -329,3 +330,12 @@ def test_a_reader_never_modifies_the_dataset(highway_dataset, tmp_path):
         for p in path.rglob("*"):
             p.chmod(p.stat().st_mode & ~0o222)
         load_expert_data(path)[0].sample(4)
+
+
+def test_the_storage_forgets_rows_written_after_the_last_manifest_only(tmp_path):
+    storage = data.ReservedMemmapStorage(8, scratch_dir=tmp_path / "s")
+    storage.set(torch.arange(5), TensorDict({"x": torch.arange(5)}, [5]))
+    storage.forget_after(3)
+    assert len(storage) == 3
+    with pytest.raises(ValueError, match="holds 3 rows, not the 4 expected"):
+        storage.forget_after(4)
