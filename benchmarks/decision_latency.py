@@ -37,7 +37,6 @@ from pfp_rl.envs.highway import make_highway_env  # noqa: E402
 from pfp_rl.model import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 
-IS_INIT = "is_init"
 LARGE_PLANNER = dict(num_candidates=64, top_k=8, optim_steps=3, horizon=10)
 
 
@@ -61,8 +60,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     frame_rate = float(ranges.get("frame_rate", args.frame_rate))
     budget = 1.0 / frame_rate
     obs = env.reset()
-    obs.set(IS_INIT, torch.zeros((), dtype=torch.bool))
-    obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, IS_INIT)
+    obs.set(keys.IS_INIT, torch.zeros((), dtype=torch.bool))
+    obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, keys.IS_INIT)
 
     torch.manual_seed(0)
     imitation = ImitationPolicy.for_env(build_model(config), env)
@@ -73,7 +72,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     # Fill the frame histories (the first call of an episode repeats the first frame).
     for policy in (imitation, planning, planning_large):
         first = obs.clone()
-        first.set(IS_INIT, torch.ones((), dtype=torch.bool))
+        first.set(keys.IS_INIT, torch.ones((), dtype=torch.bool))
         policy(first)
     action = torch.zeros(2)
 

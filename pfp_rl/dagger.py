@@ -37,7 +37,7 @@ from pfp_rl.checkpoint import checkpoint_config, load_checkpoint, load_model
 from pfp_rl.config import DataConfig
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario
-from pfp_rl.policies import IS_INIT, ImitationPolicy, with_init_tracker
+from pfp_rl.policies import ImitationPolicy, with_init_tracker
 
 
 @dataclass(frozen=True)
@@ -160,7 +160,7 @@ def collect_dagger_episode(scenario: str, seed: int, *, settings: DaggerSettings
             session.hand_over(not session.expert)
             countdown = settings.expert_frames if session.expert else int(rng.integers(lo, hi + 1))
     env.close()
-    frames = frames_from_transitions(torch.stack(rows)).exclude(IS_INIT, keys.CONTROL)
+    frames = frames_from_transitions(torch.stack(rows)).exclude(keys.IS_INIT, keys.CONTROL)
     return split_takeovers(frames, torch.tensor(by_expert), past_frames=data.past_frames,
                            min_frames=data.past_frames + data.control_horizon - 1)
 

@@ -35,6 +35,7 @@ from pfp_rl import keys
 from pfp_rl.baselines import BASELINE_LABELS, BASELINES, repeat_frame
 from pfp_rl.metrics import (
     PER_IMAGE_DISTANCES,
+    PERCEPTION_TASKS,
     balanced_control_mae,
     differential_entropy,
     diversity_distance,
@@ -45,9 +46,8 @@ from pfp_rl.metrics import (
 )
 from pfp_rl.model import PFPModel
 
-__all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown", "TASKS"]
+__all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown"]
 
-TASKS = ("segmentation", "depth", "flow")
 
 
 def _per_image(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -59,7 +59,7 @@ def _per_image(distance, a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) 
 def _distances(pred: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
     """Per image distance of each task: [B, N_f, 3] (1 - IoU, SILog, EPE); NaN without valid pixels."""
     return torch.stack([_per_image(PER_IMAGE_DISTANCES[task], pred[task], target[task], target[f"{task}_valid"])
-                        for task in TASKS], -1)
+                        for task in PERCEPTION_TASKS], -1)
 
 
 class _Accumulator:
@@ -153,7 +153,7 @@ def evaluate(
                             for s in range(num_samples)])  # [N, B, N_f, 3]
         best = dist.nanmean(2).argmin(0)  # [B, 3]: per sequence and task, the closest sample overall
         rows = torch.arange(batch.shape[0])
-        methods[best_name].add({task: samples[task][best[:, i], rows] for i, task in enumerate(TASKS)}, target)
+        methods[best_name].add({task: samples[task][best[:, i], rows] for i, task in enumerate(PERCEPTION_TASKS)}, target)
         ddm.append(_ddm(samples, target))
 
         if keys.PRESENT_SCALE in sampled.keys(include_nested=True):
@@ -176,8 +176,8 @@ def evaluate(
         if reference in perception:
             _add_m_perception(perception, perception[reference], f"m_perception{suffix}")
     ddm_all = torch.cat(ddm)  # [sequences, N_f, 3]
-    diversity = {task: ddm_all[..., i].nanmean(0).tolist() for i, task in enumerate(TASKS)}
-    diversity["mean"] = {task: _nanmean(diversity[task]) for task in TASKS}
+    diversity = {task: ddm_all[..., i].nanmean(0).tolist() for i, task in enumerate(PERCEPTION_TASKS)}
+    diversity["mean"] = {task: _nanmean(diversity[task]) for task in PERCEPTION_TASKS}
     pred, true, steer = torch.cat(ctrl_pred), torch.cat(ctrl_true), torch.cat(ctrl_steer)
     control = {
         name: [float(balanced_control_mae(pred[:, i, c], true[:, i, c], steer)) for i in range(n_c)]
@@ -226,7 +226,7 @@ def evaluate_checkpoint(
 def _ddm(samples: dict[str, torch.Tensor], target: dict[str, torch.Tensor]) -> torch.Tensor:
     """DDM per sequence, horizon and task: [B, N_f, 3]."""
     out = []
-    for task in TASKS:
+    for task in PERCEPTION_TASKS:
         b, n_f = target[task].shape[:2]
         ddm = diversity_distance(samples[task].flatten(1, 2), target[task].flatten(0, 1), PER_IMAGE_DISTANCES[task],
                                  valid=target[f"{task}_valid"].flatten(0, 1))
@@ -238,10 +238,10 @@ def _add_m_perception(perception: dict[str, dict], base: dict, key: str) -> None
     """Every method's M_perception against ``base`` as ``key``, per horizon and in ``mean``."""
     n_f = len(base["segmentation"])
     for scores in perception.values():
-        scores[key] = [_m_perception({task: scores[task][j] for task in TASKS},
-                                     {task: base[task][j] for task in TASKS}) for j in range(n_f)]
-        mean = scores.setdefault("mean", {task: _nanmean(scores[task]) for task in TASKS})
-        mean[key] = _m_perception({task: mean[task] for task in TASKS}, {task: _nanmean(base[task]) for task in TASKS})
+        scores[key] = [_m_perception({task: scores[task][j] for task in PERCEPTION_TASKS},
+                                     {task: base[task][j] for task in PERCEPTION_TASKS}) for j in range(n_f)]
+        mean = scores.setdefault("mean", {task: _nanmean(scores[task]) for task in PERCEPTION_TASKS})
+        mean[key] = _m_perception({task: mean[task] for task in PERCEPTION_TASKS}, {task: _nanmean(base[task]) for task in PERCEPTION_TASKS})
 
 
 def _nanmean(values: list[float]) -> float:

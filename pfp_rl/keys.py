@@ -63,6 +63,12 @@ CONTROL_SPEED = (CONTROL, "speed")
 CONTROL_ACCELERATION = (CONTROL, "acceleration")
 CONTROL_STEERING = (CONTROL, "steering")
 CONTROL_STEERING_RATE = (CONTROL, "steering_rate")
+FUTURE_FEATURES = "future_features"  # decoder input at each future step (ConvGRU output), [*, N_f, C, h, w]
+
+# Real env and policies -----------------------------------------------------
+TRANSITION = "transition"  # under "next": what one step of highway-env did (flow to the next frame, controls)
+COMMAND_REFUSED = "command_refused"  # the expert could not follow the command (no such exit), bool
+IS_INIT = "is_init"  # torchrl's InitTracker flag: the first frame of an episode, bool
 
 # World-model env state -----------------------------------------------------
 HIDDEN = "hidden"  # future predictor recurrent state g_t^{t+i}, [*, D, Cd, h, w]
@@ -71,3 +77,7 @@ ANCHOR_PRESENT = (ANCHOR, "present")  # the present frame's logits and log-depth
 ANCHOR_KEEP = (ANCHOR, "keep")  # 1 - p(pinned class), [*, 1, H, W]
 ANCHOR_OBSERVED_FLOW = (ANCHOR, "observed_flow")  # flow seen from t-1 to t, [*, 2, H, W]
 ANCHOR_DISPLACEMENT = (ANCHOR, "displacement")  # composed displacement from the present, [*, 2, H, W]
+IMAGINED = "imagined"  # what the scene reward read off an imagined step:
+COLLISION_RISK = (IMAGINED, "collision_risk")  # p(vehicle) on the ego's ring, [*, 1]
+OFF_ROAD_MASS = (IMAGINED, "off_road")  # p(off_road) there, [*, 1]
+PROGRESS = (IMAGINED, "progress")  # predicted flow of static pixels, metres per frame, [*, 1]

@@ -46,7 +46,6 @@ from pfp_rl.models.rigid_flow import RigidFlowHead
 
 LatentSource = Literal["future", "present", "none"]
 LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
-FUTURE_FEATURES = "future_features"
 
 
 class FutureRollout(nn.Module):
@@ -337,7 +336,7 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
         )
     stages.append(LatentSampler(source, latent_dim=config.distribution.latent_dim))
     rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])
-    decoders, decoder_keys = parts["decoders"], [FUTURE_FEATURES]
+    decoders, decoder_keys = parts["decoders"], [keys.FUTURE_FEATURES]
     dec = config.decoder
     if dec.present_path != "none":
         decoders = PresentAnchoredDecoders(
@@ -345,12 +344,12 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
             present_flow=parts.get("present_flow"))
-        decoder_keys = [FUTURE_FEATURES, keys.PIXELS]
+        decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS]
     stages += [
         TensorDictModule(
             FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
             in_keys=rollout_keys,
-            out_keys=[FUTURE_FEATURES],
+            out_keys=[keys.FUTURE_FEATURES],
         ),
         TensorDictModule(decoders, in_keys=decoder_keys,
                          out_keys=[keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW]),

@@ -55,13 +55,12 @@ from pfp_rl.envs.expert import ACCELERATION_RANGE, STEERING_RANGE
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel
 
-IS_INIT = "is_init"
 AccelerationMode = Literal["p_control", "predicted"]
 
 
 def with_init_tracker(env: EnvBase) -> EnvBase:
     """``env`` with an ``InitTracker`` (adds ``"is_init"``) unless it already writes one."""
-    if IS_INIT in env.observation_spec.keys():
+    if keys.IS_INIT in env.observation_spec.keys():
         return env
     return TransformedEnv(env, InitTracker())
 
@@ -164,13 +163,13 @@ class _HistoryPolicy(TensorDictModuleBase):
         if tuple(pixels.shape[-3:]) != (3, h, w):
             raise ValueError(f"{type(self).__name__} needs 'pixels' [*, 3, {h}, {w}] (the model's image size); got "
                              f"{tuple(pixels.shape)}. Make the env with image_size={(h, w)}.")
-        if self.config.data.past_frames > 1 and IS_INIT not in tensordict.keys():
+        if self.config.data.past_frames > 1 and keys.IS_INIT not in tensordict.keys():
             raise ValueError(
                 f"{type(self).__name__} keeps a history of {self.config.data.past_frames} frames and needs "
                 "'is_init' to know when an episode starts: wrap the env with "
                 "pfp_rl.policies.with_init_tracker(env) (torchrl's InitTracker)."
             )
-        is_init = tensordict.get(IS_INIT) if IS_INIT in tensordict.keys() else None
+        is_init = tensordict.get(keys.IS_INIT) if keys.IS_INIT in tensordict.keys() else None
         device = next(self.model.parameters()).device  # the env may live elsewhere (CPU simulator)
         return self.history.update(pixels.to(device), None if is_init is None else is_init.to(device))
 
@@ -203,7 +202,7 @@ class ImitationPolicy(_HistoryPolicy):
         self.mapping = dict(mode=mode, speed_gain=speed_gain, lookahead=lookahead, frame_rate=frame_rate,
                             acceleration_range=tuple(acceleration_range), steering_range=tuple(steering_range))
         self.actor = model.control_actor()
-        self.in_keys = [keys.PIXELS, keys.COMMAND, IS_INIT, keys.SPEED]
+        self.in_keys = [keys.PIXELS, keys.COMMAND, keys.IS_INIT, keys.SPEED]
         self.out_keys = [keys.ACTION, keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,
                          keys.CONTROL_STEERING_RATE]
 
@@ -282,7 +281,7 @@ class PlanningPolicy(_HistoryPolicy):
             advantage = TDLambdaEstimator(gamma=gamma, lmbda=lmbda, value_network=value)
             self.planner = MPPIPlanner(self.world, advantage, temperature=temperature, **common)
         self.latent = latent
-        self.in_keys = [keys.PIXELS, IS_INIT]
+        self.in_keys = [keys.PIXELS, keys.IS_INIT]
         self.out_keys = [keys.ACTION]
 
     @torch.no_grad()

@@ -14,6 +14,7 @@ from typing import Any
 import torch
 
 from pfp_rl.baselines import BASELINE_LABELS
+from pfp_rl.metrics import PERCEPTION_TASKS
 from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study_variants import (
     ABLATION_LABELS,
@@ -27,7 +28,6 @@ from pfp_rl.study_variants import (
 
 __all__ = ["build_tables", "results_json", "format_number", "format_percent"]
 
-TASKS = ("segmentation", "depth", "flow")
 DASH = "–"
 
 
@@ -82,7 +82,7 @@ def _perception_row(name: str, group: str, scores: dict | None, paper: tuple | N
         "m_perception": mean.get("m_perception"),
         "m_perception_vs_constant_motion": mean.get("m_perception_vs_constant_motion"),
         "depth": mean.get("depth"), "flow": mean.get("flow"), "segmentation": mean.get("segmentation"),
-        "per_step": {k: scores.get(k) for k in ("m_perception", "m_perception_vs_constant_motion", *TASKS)}
+        "per_step": {k: scores.get(k) for k in ("m_perception", "m_perception_vs_constant_motion", *PERCEPTION_TASKS)}
         if scores else None,
         "paper": dict(zip(("m_perception", "depth", "flow", "segmentation"), paper)) if paper else None,
     }
@@ -146,7 +146,7 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
         name = f"{model}-prob"
         record = variants.get(name)
         mean = record["eval"]["diversity"]["mean"] if record else {}
-        table2.append({"variant": name, "label": _label(name), **{t: mean.get(t) for t in TASKS},
+        table2.append({"variant": name, "label": _label(name), **{t: mean.get(t) for t in PERCEPTION_TASKS},
                        "paper": dict(zip(("depth", "flow", "segmentation"), PAPER_TABLE2[name]))})
 
     table4 = []
@@ -266,7 +266,7 @@ def _claims(table1, table2, table4, ablations, entropy) -> list[dict[str, Any]]:
           f"tau = {tau:+.2f} over {len(both)} variants" if tau is not None else DASH)
     ddm = [r for r in table2 if r["segmentation"] is not None]
     if len(ddm) == len(table2):
-        best = {t: min(ddm, key=lambda r: r[t])["variant"] for t in TASKS}
+        best = {t: min(ddm, key=lambda r: r[t])["variant"] for t in PERCEPTION_TASKS}
         claim("The Temporal Block has the lowest DDM on every task",
               all(v == "temporal_block-prob" for v in best.values()),
               ", ".join(f"{t}: {v}" for t, v in best.items()))

@@ -30,7 +30,7 @@ from tensordict import TensorDictBase
 
 from pfp_rl import keys, video
 from pfp_rl.baselines import constant_motion, repeat_frame
-from pfp_rl.metrics import differential_entropy, epe_per_image, iou, silog_per_image
+from pfp_rl.metrics import PERCEPTION_TASKS, differential_entropy, epe_per_image, iou, silog_per_image
 from pfp_rl.model import PFPModel
 from pfp_rl.palette import INVALID_COLOUR, colour_classes, legend_handles
 
@@ -219,7 +219,7 @@ def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: i
     visible = everything["depth"][everything["depth_valid"]]
     scale = dict(num_classes=k, max_depth=float(visible.max()) if visible.numel() else 50.0,
                  max_flow=max(float(torch.linalg.vector_norm(everything["flow"], dim=-3).quantile(0.99)), 1.0))
-    tasks = ("segmentation", "depth", "flow")
+    tasks = PERCEPTION_TASKS
     rows = [("input", [seq.get(keys.PIXELS)[i].permute(1, 2, 0).numpy() for i in range(data.sequence_length)])]
     rows += _coloured_rows("truth", everything, everything, tasks=tasks, lead=0, **scale)
     notes: list[tuple[str, str | None]] = [("", None)] * len(rows)

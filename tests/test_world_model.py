@@ -15,7 +15,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import EGO, OFF_ROAD, ROAD, VEHICLE, BEVSpec
-from pfp_rl.envs.world_model import COLLISION_RISK, PFPWorldModelEnv, SceneReward, ego_ring_mask
+from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward, ego_ring_mask
 from pfp_rl.model import build_model
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
@@ -220,7 +220,7 @@ def test_ego_ring_surrounds_the_ego():
 def test_collision_risk_is_kept_in_the_observation(model):
     env = PFPWorldModelEnv(model)
     out = _rollout(env, env.reset(_context()), 2, torch.zeros(2))
-    risk = out["next", COLLISION_RISK]
+    risk = out["next", keys.COLLISION_RISK]
     assert risk.shape == (2, 1) and bool(((risk >= 0) & (risk <= 1)).all())
 
 
@@ -237,7 +237,7 @@ def test_without_observed_predictions_the_rewards_are_the_same(model):
     assert keys.PREDICTION not in b.keys()
     torch.testing.assert_close(a["next", keys.REWARD], b["next", keys.REWARD])
     torch.testing.assert_close(a["next", keys.HIDDEN], b["next", keys.HIDDEN])
-    torch.testing.assert_close(a["next", COLLISION_RISK], b["next", COLLISION_RISK])
+    torch.testing.assert_close(a["next", keys.COLLISION_RISK], b["next", keys.COLLISION_RISK])
 
 
 def test_nan_actions_are_refused_naming_the_entry(model):

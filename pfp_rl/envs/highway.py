@@ -28,8 +28,6 @@ from pfp_rl.envs.bev import CLASSES, BEVSpec
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.scenarios import SCENARIOS, DrivingSession, get_scenario
 
-COMMAND_REFUSED = "command_refused"
-TRANSITION = "transition"
 _TRANSITION_TO_FRAME = {
     "flow": keys.FLOW, "flow_valid": keys.FLOW_VALID, "action": keys.ACTION,
     "speed": keys.SPEED, "steering": keys.STEERING, "acceleration": keys.ACCELERATION,
@@ -142,7 +140,7 @@ class HighwayBEVEnv(EnvBase):
                     "depth": t(record["depth"]),
                     "depth_valid": t(record["depth_valid"]),
                 },
-                TRANSITION: {
+                keys.TRANSITION: {
                     "flow": t(past["flow"]),
                     "flow_valid": t(past["flow_valid"]),
                     "action": t(past["action"], dtype=f32),
@@ -155,7 +153,7 @@ class HighwayBEVEnv(EnvBase):
                 keys.ACCELERATION: torch.tensor([record["acceleration"]], dtype=f32),
                 keys.COMMAND: torch.tensor(record["command"], dtype=torch.int64),
                 keys.MANOEUVRE: torch.tensor(record["manoeuvre"], dtype=torch.int64),
-                COMMAND_REFUSED: torch.tensor(record["command_refused"]),
+                keys.COMMAND_REFUSED: torch.tensor(record["command_refused"]),
             },
             batch_size=[],
         )
@@ -191,12 +189,12 @@ def frames_from_transitions(batch: TensorDictBase) -> TensorDict:
     ``"acceleration"`` from ``("next", "transition", ...)``, and keeps ``("next", "done" |
     "terminated" | "truncated" | "reward")``. Next observations are dropped (frame t+1 is row t+1).
     """
-    out = batch.exclude(keys.NEXT, TRANSITION, "collector")
+    out = batch.exclude(keys.NEXT, keys.TRANSITION, "collector")
     for name, key in _TRANSITION_TO_FRAME.items():
-        out.set(key, batch.get((keys.NEXT, TRANSITION, name)))
+        out.set(key, batch.get((keys.NEXT, keys.TRANSITION, name)))
     for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED, keys.REWARD):
         out.set((keys.NEXT, key), batch.get((keys.NEXT, key)))
     return out
 
 
-__all__ = ["frames_from_transitions", "TRANSITION", "COMMAND_REFUSED", "HighwayBEVEnv", "SCENARIOS", "make_highway_env"]
+__all__ = ["frames_from_transitions", "HighwayBEVEnv", "SCENARIOS", "make_highway_env"]

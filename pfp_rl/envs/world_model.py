@@ -48,10 +48,6 @@ from pfp_rl.models.present_path import PresentAnchoredDecoders
 
 PREDICTIONS: tuple[str, ...] = FutureDecoders.HEADS
 # What SceneReward measured at each step, kept in the observation (drive metrics, pictures).
-IMAGINED = "imagined"
-COLLISION_RISK = (IMAGINED, "collision_risk")
-OFF_ROAD_MASS = (IMAGINED, "off_road")
-PROGRESS = (IMAGINED, "progress")
 # highway-env's Vehicle.LENGTH / WIDTH, metres.
 EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
 
@@ -253,7 +249,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         world_model = TensorDictSequential(
             step,
             TensorDictModule(reward, in_keys=[keys.PRED_SEGMENTATION] + ([keys.PRED_FLOW] if "flow" in outputs else []),
-                             out_keys=[keys.REWARD, keys.TERMINATED, COLLISION_RISK, OFF_ROAD_MASS, PROGRESS]),
+                             out_keys=[keys.REWARD, keys.TERMINATED, keys.COLLISION_RISK, keys.OFF_ROAD_MASS, keys.PROGRESS]),
             _DoneFromTerminated(),
         )
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
@@ -287,7 +283,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         observation = {
             keys.HIDDEN: Unbounded((cfg.future.layers, cfg.dynamics.out_channels, fh, fw)),
             keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
-            IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (COLLISION_RISK, OFF_ROAD_MASS, PROGRESS)}),
+            keys.IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (keys.COLLISION_RISK, keys.OFF_ROAD_MASS, keys.PROGRESS)}),
         }
         if self._anchoring[0] is not None:
             k = cfg.data.num_classes
@@ -415,5 +411,5 @@ class _DoneFromTerminated(TensorDictModuleBase):
         return tensordict.set(keys.DONE, tensordict.get(keys.TERMINATED).clone())
 
 
-__all__ = ["COLLISION_RISK", "OFF_ROAD_MASS", "PREDICTIONS", "PROGRESS", "AnchoredImaginationStep", "ImaginationStep",
+__all__ = ["PREDICTIONS", "AnchoredImaginationStep", "ImaginationStep",
            "PFPWorldModelEnv", "SceneReward", "ego_ring_mask"]
