@@ -1,6 +1,7 @@
 """The curated public API resolves, and ``import pfp_rl`` stays light."""
 from __future__ import annotations
 
+import importlib
 import subprocess
 import sys
 
@@ -10,9 +11,20 @@ import pfp_rl
 import pfp_rl.envs
 
 
-@pytest.mark.parametrize("name", pfp_rl.__all__)
-def test_every_public_name_resolves(name):
-    assert getattr(pfp_rl, name) is not None
+SHADOWED = {"train", "visualize"}
+"""Functions named like the module that defines them: once ``pfp_rl.train`` (the module) is imported, the
+import system sets the package's attribute to the module (issue 16 renames the modules)."""
+
+
+@pytest.mark.parametrize("name", [
+    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="issue 16: the module shadows the function"))
+    if n in SHADOWED else n for n in pfp_rl.__all__
+])
+def test_every_public_name_is_the_object_its_module_defines(name):
+    module = importlib.import_module(pfp_rl._EXPORTS[name])
+    expected = module if name == "metrics" else getattr(module, name)
+    assert getattr(pfp_rl, name) is expected
+    assert name == "metrics" or expected.__module__.startswith("pfp_rl.")
 
 
 def test_unknown_name_lists_the_public_ones():
@@ -26,9 +38,9 @@ def test_import_does_not_load_highway_env():
 
 
 @pytest.mark.parametrize("name", pfp_rl.envs.__all__)
-def test_every_name_pfp_rl_envs_exports_resolves(name):
+def test_every_name_pfp_rl_envs_exports_is_its_modules(name):
     # issue 15: `from pfp_rl.envs import make_highway_env` failed, the package exported nothing
-    assert getattr(pfp_rl.envs, name) is not None
+    assert getattr(pfp_rl.envs, name) is getattr(importlib.import_module(pfp_rl.envs._EXPORTS[name]), name)
 
 
 def test_import_of_pfp_rl_envs_loads_neither_highway_env_nor_torchrl():
