@@ -5,7 +5,7 @@ For each dataset folder (one scenario each, seeds no training used) it writes, i
 - Table 1 per horizon (:func:`pfp_rl.evaluate.evaluate`): Repeat frame, constant motion, one sample,
   best of N; M_perception against Repeat frame and against constant motion;
 - per-class IoU at +0.4 / +1.0 / +2.0 s of one sample beside Repeat frame's;
-- how different the sampled futures are (:func:`pfp_rl.train.sample_diversity`: the fraction of
+- how different the sampled futures are (:func:`pfp_rl.training.loop.sample_diversity`: the fraction of
   pixels whose class differs between two samples) and the present distribution's entropy;
 - the entropy's AUROC, ambiguous scenes (intersection, roundabout) against straight highway driving
   (the paper's section 5.2 claim).
@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.baselines import repeat_frame  # noqa: E402
-from pfp_rl.checkpoint import load_model  # noqa: E402
+from pfp_rl.training.checkpoint import load_model  # noqa: E402
 from pfp_rl.data import MANIFEST  # noqa: E402
 from pfp_rl.envs.bev import CLASSES  # noqa: E402
 from pfp_rl.evaluate import evaluate  # noqa: E402
@@ -34,7 +34,7 @@ from pfp_rl.metrics import auroc, iou  # noqa: E402
 from pfp_rl.sources import fixed_batches  # noqa: E402
 from pfp_rl.study import default_checkpoint, entropy_records  # noqa: E402
 from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS  # noqa: E402
-from pfp_rl.train import sample_diversity  # noqa: E402
+from pfp_rl.training.loop import sample_diversity  # noqa: E402
 
 ROWS = {"repeat_frame": "Repeat frame", "constant_motion": "Constant motion", "sample": "Ours (sample)"}
 

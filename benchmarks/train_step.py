@@ -6,7 +6,7 @@ step's convolution FLOPs (the peak *for convolutions like ours*; its channels-la
 better of the two counts). FLOPs are counted with ``torch.utils.flop_counter.FlopCounterMode``
 (matmuls and convolutions, forward and backward), so FLOP/s of the step and of the peaks compare
 like with like. Goal of issue 7: the step at >= 50% of the conv peak. ``--compile`` adds the step
-with :func:`pfp_rl.compile.compile_model` (its compilation time is reported, not timed as a step).
+with :func:`pfp_rl.training.compile.compile_model` (its compilation time is reported, not timed as a step).
 As in the recipe, a preset that pre-trains perception steps with it frozen; ``perception_forward`` times
 the frozen perception's forward pass on the step's frames, the most a cache of its features could save
 (issue 11), reported as its share of the step.
@@ -41,7 +41,7 @@ from benchmarks.common import (  # noqa: E402
     write_json,
 )
 from pfp_rl import keys  # noqa: E402
-from pfp_rl.compile import compile_model  # noqa: E402
+from pfp_rl.training.compile import compile_model  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.losses import PFPLoss  # noqa: E402
 from pfp_rl.model import build_model  # noqa: E402
@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="train_step.json")
     parser.add_argument("--batch-size", type=int, default=None, help="default: the preset's train.batch_size")
     parser.add_argument("--compile", action="store_true",
-                        help="also time the step with pfp_rl.compile.compile_model (compiling takes minutes)")
+                        help="also time the step with pfp_rl.training.compile.compile_model (compiling takes minutes)")
     args = parse(parser, argv)
     repeats = repeats_of(args)
     config = PFPConfig.preset(args.preset)

@@ -14,7 +14,7 @@ _EXPORTS: dict[str, str] = {
     "PFPConfig": "pfp_rl.config",
     "build_model": "pfp_rl.model",
     "PFPModel": "pfp_rl.model",
-    "compile_model": "pfp_rl.compile",
+    "compile_model": "pfp_rl.training.compile",
     # losses and metrics
     "PFPLoss": "pfp_rl.losses",
     "ConditionalImitationLoss": "pfp_rl.losses",
@@ -30,8 +30,8 @@ _EXPORTS: dict[str, str] = {
     "ImitationPolicy": "pfp_rl.policies",
     "PlanningPolicy": "pfp_rl.policies",
     # training, evaluation, pictures
-    "train": "pfp_rl.train",
-    "load_model": "pfp_rl.checkpoint",
+    "train": "pfp_rl.training.loop",
+    "load_model": "pfp_rl.training.checkpoint",
     "evaluate_checkpoint": "pfp_rl.evaluate",
     "visualize": "pfp_rl.visualize",
 }

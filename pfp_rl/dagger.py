@@ -33,7 +33,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys
-from pfp_rl.checkpoint import checkpoint_config, load_checkpoint, load_model
+from pfp_rl.training.checkpoint import checkpoint_config, load_checkpoint, load_model
 from pfp_rl.config import DataConfig
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario

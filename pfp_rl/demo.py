@@ -79,7 +79,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     if threads is not None:
         torch.set_num_threads(threads)
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
-    from pfp_rl.train import train
+    from pfp_rl.training.loop import train
     from pfp_rl.visualize import visualize
 
     size = DEMO_SIZES["quick" if quick else "full"]
@@ -132,7 +132,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     times["evaluate"] = time.monotonic() - start
 
     start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
-    from pfp_rl.checkpoint import load_model
+    from pfp_rl.training.checkpoint import load_model
     from pfp_rl.sources import fixed_batches
 
     model = load_model(ckpt, device=device)

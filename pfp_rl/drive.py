@@ -34,7 +34,7 @@ from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction
 from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys, video
-from pfp_rl.checkpoint import load_model
+from pfp_rl.training.checkpoint import load_model
 from pfp_rl.envs.highway import make_highway_env
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel

@@ -211,7 +211,7 @@ def evaluate_checkpoint(
     seed: int = 1234,
 ) -> dict:
     """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`."""
-    from pfp_rl.checkpoint import load_model
+    from pfp_rl.training.checkpoint import load_model
     from pfp_rl.sources import fixed_batches
 
     model = load_model(checkpoint, device=device)

@@ -9,7 +9,7 @@ changing a single prediction of the world model: :func:`fit_control_head` update
 loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.sources.MixedSequenceSource`).
 
 Examples:
-    >>> from pfp_rl.checkpoint import load_model   # doctest: +SKIP
+    >>> from pfp_rl.training.checkpoint import load_model   # doctest: +SKIP
     >>> model = load_model("pfp_rl/assets/cpu.pt")   # doctest: +SKIP
     >>> result = fit_control_head(model, ["data/intersection", "data/dagger1"], steps=1000)  # doctest: +SKIP
 """
@@ -100,7 +100,7 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
     """Train ``model.parts["control"]`` for ``steps`` Adam steps on windows of ``data``; the rest stays fixed.
 
     Args:
-        model: a :class:`PFPModel` (e.g. :func:`pfp_rl.checkpoint.load_model`); changed in place,
+        model: a :class:`PFPModel` (e.g. :func:`pfp_rl.training.checkpoint.load_model`); changed in place,
             left in eval mode.
         data: dataset folders (expert and DAgger data alike).
         batch_size: windows per step (default ``config.train.batch_size``).

@@ -4,7 +4,7 @@
 
 1. collects an expert training set and a held-out test set on disjoint seeds, one dataset per
    scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data`);
-2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.train.train`) on the mixed
+2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.training.loop.train`) on the mixed
    training sets (:class:`pfp_rl.sources.MixedSequenceSource`);
 3. evaluates it on fixed test windows (:func:`pfp_rl.evaluate.evaluate`: Tables 1, 2, 4) and records
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
@@ -19,7 +19,7 @@ Everything lands under one study folder::
     OUT/study.json                        settings, data sizes, machine, one entry per invocation
     OUT/data/{train,test}/<scenario>/     expert datasets (pfp_rl.data)
     OUT/perception/perception.pt          the perception pre-trained once for every variant
-    OUT/runs/<variant>/                   a pfp_rl.train run folder, plus done.json when evaluated
+    OUT/runs/<variant>/                   a pfp_rl.training.loop run folder, plus done.json when evaluated
     OUT/drive/<policy>.json               closed-loop results
     OUT/figures/                          sampled futures
 
@@ -144,12 +144,12 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
 
     The paper's perception encoders are pre-trained once and frozen for every model it compares, and
     every variant of the study has the same perception and decoders, so one pre-training serves all;
-    each variant then starts from it (:func:`pfp_rl.checkpoint.load_perception`). Resumable: an
+    each variant then starts from it (:func:`pfp_rl.training.checkpoint.load_perception`). Resumable: an
     existing file is reused.
     """
-    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, save_perception
+    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, save_perception
     from pfp_rl.model import build_model
-    from pfp_rl.pretrain import pretrain_perception
+    from pfp_rl.training.pretrain import pretrain_perception
     from pfp_rl.sources import MixedSequenceSource, open_datasets
 
     config = settings.base_config()
@@ -169,11 +169,11 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
 def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,
                 batches: dict[str, list], time_budget_s: float | None) -> dict | None:
     """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
-    from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, load_model
+    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
     from pfp_rl.evaluate import evaluate
     from pfp_rl.model import parameter_counts
     from pfp_rl.sources import MixedSequenceSource, open_datasets
-    from pfp_rl.train import train
+    from pfp_rl.training.loop import train
 
     config = variant.config(settings.base_config())
     ckpt = run_dir / "checkpoints" / "latest.pt"

@@ -83,7 +83,7 @@ def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> di
 
 def ship_checkpoints(done: dict[str, dict]) -> dict[str, str]:
     """Weights-only copies of the best model and the planner's model in ``pfp_rl/assets/``."""
-    from pfp_rl.checkpoint import load_model, save_checkpoint
+    from pfp_rl.training.checkpoint import load_model, save_checkpoint
 
     shipped = {}
     for role, variant in (("model", best_model(done)), ("planner", "planner" if "planner" in done else None)):
@@ -104,8 +104,8 @@ def make_figures(report_dir: Path, done: dict[str, dict], batches: dict[str, lis
     """Sampled futures of the best model at the intersection test windows where its samples differ most."""
     import torch
 
-    from pfp_rl.checkpoint import load_model
-    from pfp_rl.train import sample_diversity
+    from pfp_rl.training.checkpoint import load_model
+    from pfp_rl.training.loop import sample_diversity
     from pfp_rl.visualize import visualize
 
     variant = best_model(done)

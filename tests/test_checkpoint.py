@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from pfp_rl.checkpoint import (
+from pfp_rl.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
     load_model,
@@ -173,8 +173,8 @@ def test_checkpoint_is_readable_like_any_file_it_replaces(tmp_path, debug_model)
 
 
 def test_exported_weights_load_like_the_checkpoint_without_optimiser(tmp_path):
-    from pfp_rl.checkpoint import export_weights
-    from pfp_rl.distributed import weights_digest
+    from pfp_rl.training.checkpoint import export_weights
+    from pfp_rl.training.distributed import weights_digest
 
     model = build_model("debug")
     model.freeze_perception()

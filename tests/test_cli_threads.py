@@ -4,13 +4,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-import pfp_rl.checkpoint
+import pfp_rl.training.checkpoint
 import pfp_rl.data
 import pfp_rl.demo
 import pfp_rl.drive
 import pfp_rl.evaluate
 import pfp_rl.study
-import pfp_rl.train
+import pfp_rl.training.loop
 from pfp_rl.cli import SUBCOMMANDS, main, subcommand_parsers
 
 THREADS = torch.get_num_threads() + 1  # differs from the current count, so setting it shows
@@ -47,12 +47,12 @@ def test_every_sub_command_that_runs_torch_has_threads():
 
 
 @pytest.mark.parametrize("argv, module, work", [
-    (["train", "--data", "d", "--preset", "debug"], pfp_rl.train, "train"),
+    (["train", "--data", "d", "--preset", "debug"], pfp_rl.training.loop, "train"),
     (["eval", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.evaluate, "evaluate_checkpoint"),
-    (["visualize", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.checkpoint, "load_model"),
+    (["visualize", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
     (["drive", "--policy", "expert"], pfp_rl.drive, "drive"),
     (["collect", "--scenario", "highway", "--episodes", "1"], pfp_rl.data, "collect_expert_data"),
-    (["imitate", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.checkpoint, "load_model"),
+    (["imitate", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
     (["demo", "--quick"], pfp_rl.demo, "run_demo"),
 ])
 def test_threads_are_set_before_the_work_starts(argv, module, work, threads_at_work, tmp_path):

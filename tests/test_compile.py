@@ -6,12 +6,12 @@ import copy
 import pytest
 import torch
 
-from pfp_rl.checkpoint import load_model
-from pfp_rl.compile import compile_model
+from pfp_rl.training.checkpoint import load_model
+from pfp_rl.training.compile import compile_model
 from pfp_rl.config import PFPConfig
 from pfp_rl.model import build_model
 from pfp_rl.synthetic import random_batch
-from pfp_rl.train import train
+from pfp_rl.training.loop import train
 
 CFG = PFPConfig.preset("debug")
 
@@ -44,7 +44,7 @@ def test_train_compiles_when_asked_and_its_checkpoint_loads_uncompiled(tmp_path,
         compiled.append(model)
         return compile_model(model, parts=("control",))
 
-    monkeypatch.setattr("pfp_rl.train.compile_model", control_only)
+    monkeypatch.setattr("pfp_rl.training.loop.compile_model", control_only)
     config = CFG.replace(train={"steps": 2, "checkpoint_every": 2, "eval_every": 2})
     result = train(config, sample=lambda: random_batch(config, config.train.batch_size), out=tmp_path / "run",
                    progress=False, device="cpu", tensorboard=False, compile=True)

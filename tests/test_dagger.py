@@ -12,7 +12,7 @@ import torch
 from tensordict import TensorDict
 
 from pfp_rl import keys
-from pfp_rl.checkpoint import load_model, save_checkpoint
+from pfp_rl.training.checkpoint import load_model, save_checkpoint
 from pfp_rl.config import PFPConfig
 from pfp_rl.dagger import DaggerSettings, expert_runs, split_takeovers
 from pfp_rl.data import collect_expert_data, load_expert_data

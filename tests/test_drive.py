@@ -9,7 +9,7 @@ import sys
 import pytest
 import torch
 
-from pfp_rl.checkpoint import save_checkpoint
+from pfp_rl.training.checkpoint import save_checkpoint
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.scenarios import SCENARIOS
 from pfp_rl.drive import drive, format_table, imagine_along, summarize, write_results

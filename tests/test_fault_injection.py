@@ -21,13 +21,13 @@ import pytest
 import torch
 
 import pfp_rl.data as data
-from pfp_rl.checkpoint import load_checkpoint, load_model
+from pfp_rl.training.checkpoint import load_checkpoint, load_model
 from pfp_rl.cli import main
 from pfp_rl.config import PFPConfig
 from pfp_rl.data import collect_expert_data, load_expert_data, read_manifest
-from pfp_rl.distributed import weights_digest
+from pfp_rl.training.distributed import weights_digest
 from pfp_rl.synthetic import random_batch
-from pfp_rl.train import train
+from pfp_rl.training.loop import train
 
 REPO = Path(__file__).resolve().parents[1]
 EPISODES = 3
@@ -196,8 +196,8 @@ def test_a_real_disk_filled_by_another_process_is_an_error_not_a_crash(tmp_path)
 TRAIN = textwrap.dedent("""
     import os, sys
     import torch
-    import pfp_rl.checkpoint as checkpoint
-    import pfp_rl.train as training
+    import pfp_rl.training.checkpoint as checkpoint
+    import pfp_rl.training.loop as training
     from pfp_rl.config import PFPConfig
     from pfp_rl.synthetic import random_batch
     out, point, nth = sys.argv[1], sys.argv[2], int(sys.argv[3])

@@ -259,7 +259,7 @@ def test_with_present_flow_every_future_frame_starts_at_the_observed_flow():
 
 
 def test_present_flow_is_pretrained_on_frame_pairs_and_frozen():
-    from pfp_rl.pretrain import observed_flow_epe, pretrain_perception
+    from pfp_rl.training.pretrain import observed_flow_epe, pretrain_perception
 
     cfg = _config("warp", present_flow=True)
     model = build_model(cfg)

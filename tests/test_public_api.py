@@ -11,8 +11,8 @@ import pfp_rl
 import pfp_rl.envs
 
 
-SHADOWED = {"train", "visualize"}
-"""Functions named like the module that defines them: once ``pfp_rl.train`` (the module) is imported, the
+SHADOWED = {"visualize"}
+"""Functions named like the module that defines them: once ``pfp_rl.training.loop`` (the module) is imported, the
 import system sets the package's attribute to the module (issue 16 renames the modules)."""
 
 

@@ -11,13 +11,13 @@ from pathlib import Path
 import pytest
 import torch
 
-from pfp_rl.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
+from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
 from pfp_rl.config import PFPConfig
-from pfp_rl.distributed import weights_digest
+from pfp_rl.training.distributed import weights_digest
 from pfp_rl.model import build_model
 from pfp_rl.sources import check_dataset
 from pfp_rl.synthetic import random_batch
-from pfp_rl.train import TrainingDiverged, sample_diversity, train
+from pfp_rl.training.loop import TrainingDiverged, sample_diversity, train
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -118,7 +118,7 @@ def test_resume_from_a_truncated_checkpoint_is_a_clear_error(tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
-    import pfp_rl.train as train_module
+    import pfp_rl.training.loop as train_module
 
     original = train_module.PFPLoss.from_config
     calls = {"n": 0}
@@ -148,7 +148,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch
 
 def test_a_run_that_diverges_after_a_damaged_checkpoint_says_it_is_not_good(tmp_path, monkeypatch):
     # issue 14: the message called the last checkpoint good without looking at it
-    import pfp_rl.train as train_module
+    import pfp_rl.training.loop as train_module
 
     original = train_module.PFPLoss.from_config
     latest = tmp_path / "run" / "checkpoints" / "latest.pt"
@@ -219,7 +219,7 @@ _WORKER = """
 import sys, torch
 from pfp_rl.config import PFPConfig
 from pfp_rl.synthetic import random_batch
-from pfp_rl.train import train
+from pfp_rl.training.loop import train
 cfg = PFPConfig.preset("debug").replace(train={"steps": 3, "checkpoint_every": 2, "eval_every": 3})
 def sample():
     return random_batch(cfg, cfg.train.batch_size, seed=int(torch.randint(0, 2**31, ())))

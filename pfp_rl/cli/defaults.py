@@ -27,7 +27,7 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
     """``data``, else ``episodes`` expert episodes of ``scenario`` collected into ``out/data/<scenario>``."""
     if data:
         return list(data)
-    from pfp_rl.checkpoint import load_checkpoint
+    from pfp_rl.training.checkpoint import load_checkpoint
     from pfp_rl.config import PFPConfig
     from pfp_rl.data import MANIFEST, collect_expert_data, read_manifest
 

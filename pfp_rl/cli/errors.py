@@ -16,8 +16,8 @@ DIVERGED = 3
 
 def run_reporting_errors(command: str, run: Callable[[], int | None]) -> int:
     """``run()``'s exit code (None -> 0), or the code of a known error, reported on stderr."""
-    from pfp_rl.checkpoint import CheckpointError
-    from pfp_rl.train import TrainingDiverged
+    from pfp_rl.training.checkpoint import CheckpointError
+    from pfp_rl.training.loop import TrainingDiverged
 
     try:
         return int(run() or 0)

@@ -39,7 +39,7 @@ def default_out(checkpoint: str, name: str = "eval") -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
-    from pfp_rl.distributed import default_device
+    from pfp_rl.training.distributed import default_device
     from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
 
     apply_threads(args.threads)

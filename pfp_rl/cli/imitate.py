@@ -37,7 +37,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.checkpoint import load_model, save_checkpoint
+    from pfp_rl.training.checkpoint import load_model, save_checkpoint
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.cli.train import parse_overrides
     from pfp_rl.imitation import fit_control_head, with_new_control_head

@@ -129,7 +129,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.train import train
+    from pfp_rl.training.loop import train
 
     apply_threads(args.threads)
     config = build_config(args)

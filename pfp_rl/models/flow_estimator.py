@@ -9,7 +9,7 @@ upsamples it. Most of a bird's-eye view is texture-less (grass, asphalt), where 
 there the flow is the ego's own rigid motion, so the estimator regresses that motion from the pooled
 features (three numbers, :func:`~pfp_rl.models.rigid_flow.rigid_flow_field`) and adds a local residual
 where things move on their own. Pre-trained with the perception on the flow labels of frame pairs
-(:func:`pfp_rl.pretrain.pretrain_perception`), it gives
+(:func:`pfp_rl.training.pretrain.pretrain_perception`), it gives
 :class:`~pfp_rl.models.present_path.PresentAnchoredDecoders` the motion it observed.
 """
 from __future__ import annotations

@@ -93,7 +93,7 @@ class PresentAnchoredDecoders(nn.Module):
             (final layers zero-initialised by :meth:`zero_corrections`), their flow output is the
             predicted flow.
         present_heads: single-frame segmentation and depth heads on the semantic features (the ones
-            perception pre-training trains, :func:`pfp_rl.pretrain.pretrain_perception`).
+            perception pre-training trains, :func:`pfp_rl.training.pretrain.pretrain_perception`).
         encoder: the perception encoder whose semantic branch the heads read.
         present_index: t, the present frame's index in the sequence.
         present_stage: which features of the semantic branch the heads read (-1: its output, the

@@ -3,7 +3,7 @@
 :func:`train` is what ``pfp-rl train`` runs. One run lives in one folder::
 
     RUN/config.json              the PFPConfig
-    RUN/checkpoints/latest.pt    model, optimiser, step, config, RNG states (pfp_rl.checkpoint)
+    RUN/checkpoints/latest.pt    model, optimiser, step, config, RNG states (pfp_rl.training.checkpoint)
     RUN/logs/scalars/*.csv       torchrl CSVLogger (train/*, eval/*); RUN/tensorboard/ when installed
     RUN/train_summary.json       final step, losses, evaluation, why it stopped, per-rank weight digests
 
@@ -31,7 +31,7 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
-from pfp_rl.checkpoint import (
+from pfp_rl.training.checkpoint import (
     PERCEPTION_CHECKPOINT,
     CheckpointError,
     check_same_config,
@@ -43,9 +43,9 @@ from pfp_rl.checkpoint import (
     save_perception,
     set_rng_state,
 )
-from pfp_rl.compile import compile_model
+from pfp_rl.training.compile import compile_model
 from pfp_rl.config import PFPConfig
-from pfp_rl.distributed import (
+from pfp_rl.training.distributed import (
     DistInfo,
     any_rank,
     barrier,
@@ -56,7 +56,7 @@ from pfp_rl.distributed import (
 )
 from pfp_rl.losses import PFPLoss
 from pfp_rl.model import PFPModel, build_model
-from pfp_rl.pretrain import pretrain_perception
+from pfp_rl.training.pretrain import pretrain_perception
 
 __all__ = ["train", "TrainResult", "TrainingDiverged", "LOSS_NAMES", "sample_diversity"]
 
@@ -209,10 +209,10 @@ def train(
         progress: show a progress bar with the current losses (rank 0).
         tensorboard: also log to TensorBoard; default: when it is installed.
         eval_sequences: held-out sequences of the periodic evaluation.
-        compile: ``torch.compile`` the networks (:func:`pfp_rl.compile.compile_model`) before the
+        compile: ``torch.compile`` the networks (:func:`pfp_rl.training.compile.compile_model`) before the
             main training loop. Opt-in: on 1 CPU core it gave ~1.1x per step after minutes of
             compilation (docs/PERFORMANCE.md).
-        perception_from: a checkpoint with a pre-trained perception (:func:`pfp_rl.checkpoint.
+        perception_from: a checkpoint with a pre-trained perception (:func:`pfp_rl.training.checkpoint.
             load_perception`, e.g. another run's ``checkpoints/perception.pt``) to start from, frozen,
             instead of pre-training one: every variant of a study shares one perception.
 

@@ -256,7 +256,7 @@ def load_model(
 
 
 PERCEPTION_CHECKPOINT = "perception.pt"
-"""Written by :func:`pfp_rl.train.train` in ``RUN/checkpoints/`` right after perception pre-training."""
+"""Written by :func:`pfp_rl.training.loop.train` in ``RUN/checkpoints/`` right after perception pre-training."""
 
 
 def save_perception(path: str | os.PathLike, model: PFPModel, *, pretrain_steps: int) -> Path:
@@ -297,7 +297,7 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
 
 def export_weights(source: str | os.PathLike, target: str | os.PathLike) -> Path:
     """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
-    for shipping: ``python -c "from pfp_rl.checkpoint import export_weights; export_weights(A, B)"``."""
+    for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``."""
     payload = load_checkpoint(source, map_location="cpu")
     model = load_model(source)
     extra = {k: v for k, v in payload["extra"].items() if k == "perception_frozen"}
