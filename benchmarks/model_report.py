@@ -2,7 +2,7 @@
 
 For each dataset folder (one scenario each, seeds no training used) it writes, into one Markdown file:
 
-- Table 1 per horizon (:func:`pfp_rl.evaluate.evaluate`): Repeat frame, constant motion, one sample,
+- Table 1 per horizon (:func:`pfp_rl.evaluation.evaluate.evaluate`): Repeat frame, constant motion, one sample,
   best of N; M_perception against Repeat frame and against constant motion;
 - per-class IoU at +0.4 / +1.0 / +2.0 s of one sample beside Repeat frame's;
 - how different the sampled futures are (:func:`pfp_rl.training.loop.sample_diversity`: the fraction of
@@ -29,7 +29,7 @@ from pfp_rl.baselines import repeat_frame  # noqa: E402
 from pfp_rl.training.checkpoint import load_model  # noqa: E402
 from pfp_rl.data import MANIFEST  # noqa: E402
 from pfp_rl.envs.bev import CLASSES  # noqa: E402
-from pfp_rl.evaluate import evaluate  # noqa: E402
+from pfp_rl.evaluation.evaluate import evaluate  # noqa: E402
 from pfp_rl.metrics import auroc, iou  # noqa: E402
 from pfp_rl.sources import fixed_batches  # noqa: E402
 from pfp_rl.study import default_checkpoint, entropy_records  # noqa: E402

@@ -21,7 +21,7 @@ from tensordict import TensorDict  # noqa: E402
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.training.checkpoint import load_model  # noqa: E402
 from pfp_rl.envs import PFPWorldModelEnv, SceneReward, make_highway_env  # noqa: E402
-from pfp_rl.palette import colour_classes, legend_handles  # noqa: E402
+from pfp_rl.evaluation.palette import colour_classes, legend_handles  # noqa: E402
 from pfp_rl.study import default_checkpoint  # noqa: E402
 
 

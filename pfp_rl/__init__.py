@@ -32,8 +32,8 @@ _EXPORTS: dict[str, str] = {
     # training, evaluation, pictures
     "train": "pfp_rl.training.loop",
     "load_model": "pfp_rl.training.checkpoint",
-    "evaluate_checkpoint": "pfp_rl.evaluate",
-    "visualize": "pfp_rl.visualize",
+    "evaluate_checkpoint": "pfp_rl.evaluation.evaluate",
+    "visualize": "pfp_rl.evaluation.pictures",
 }
 
 __all__ = sorted(_EXPORTS)

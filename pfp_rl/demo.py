@@ -78,9 +78,9 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     """
     if threads is not None:
         torch.set_num_threads(threads)
-    from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
+    from pfp_rl.evaluation.evaluate import evaluate_checkpoint, format_markdown, write_report
     from pfp_rl.training.loop import train
-    from pfp_rl.visualize import visualize
+    from pfp_rl.evaluation.pictures import visualize
 
     size = DEMO_SIZES["quick" if quick else "full"]
     out = Path(out)

@@ -6,10 +6,10 @@
    scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data`);
 2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.training.loop.train`) on the mixed
    training sets (:class:`pfp_rl.sources.MixedSequenceSource`);
-3. evaluates it on fixed test windows (:func:`pfp_rl.evaluate.evaluate`: Tables 1, 2, 4) and records
+3. evaluates it on fixed test windows (:func:`pfp_rl.evaluation.evaluate.evaluate`: Tables 1, 2, 4) and records
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
 4. drives the best imitation policy and the planner closed-loop next to the expert
-   (:func:`pfp_rl.drive.drive`);
+   (:func:`pfp_rl.evaluation.drive.drive`);
 5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study_tables`,
    :mod:`pfp_rl.study_report`); driving, pictures and shipped checkpoints are in
    :mod:`pfp_rl.study_outputs`.
@@ -170,7 +170,7 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
                 batches: dict[str, list], time_budget_s: float | None) -> dict | None:
     """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
     from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
-    from pfp_rl.evaluate import evaluate
+    from pfp_rl.evaluation.evaluate import evaluate
     from pfp_rl.model import parameter_counts
     from pfp_rl.sources import MixedSequenceSource, open_datasets
     from pfp_rl.training.loop import train

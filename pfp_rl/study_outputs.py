@@ -48,7 +48,7 @@ def best_model(done: dict[str, dict]) -> str | None:
 
 def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> dict[str, dict]:
     """Closed-loop driving of the expert, the best imitation policy and the planner; cached on disk."""
-    from pfp_rl.drive import drive, summarize
+    from pfp_rl.evaluation.drive import drive, summarize
 
     jobs = {"expert": None, "imitation": best_imitation(done), "plan": "planner" if "planner" in done else None}
     results: dict[str, dict] = {}
@@ -106,7 +106,7 @@ def make_figures(report_dir: Path, done: dict[str, dict], batches: dict[str, lis
 
     from pfp_rl.training.checkpoint import load_model
     from pfp_rl.training.loop import sample_diversity
-    from pfp_rl.visualize import visualize
+    from pfp_rl.evaluation.pictures import visualize
 
     variant = best_model(done)
     if variant is None:

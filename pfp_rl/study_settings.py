@@ -97,7 +97,7 @@ class StudySettings:
     def base_config(self) -> PFPConfig:
         cfg = PFPConfig.preset(self.preset)
         every = max(1, self.steps // 4)
-        # Held-out losses once, at the end (the report's numbers come from pfp_rl.evaluate).
+        # Held-out losses once, at the end (the report's numbers come from pfp_rl.evaluation.evaluate).
         train = {"steps": self.steps, "seed": self.seed, "eval_every": self.steps,
                  "checkpoint_every": max(1, min(every, 100)), "log_every": max(1, min(every, 25))}
         if self.batch_size is not None:

@@ -7,8 +7,8 @@ import torch
 import pfp_rl.training.checkpoint
 import pfp_rl.data
 import pfp_rl.demo
-import pfp_rl.drive
-import pfp_rl.evaluate
+import pfp_rl.evaluation.drive
+import pfp_rl.evaluation.evaluate
 import pfp_rl.study
 import pfp_rl.training.loop
 from pfp_rl.cli import SUBCOMMANDS, main, subcommand_parsers
@@ -48,9 +48,9 @@ def test_every_sub_command_that_runs_torch_has_threads():
 
 @pytest.mark.parametrize("argv, module, work", [
     (["train", "--data", "d", "--preset", "debug"], pfp_rl.training.loop, "train"),
-    (["eval", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.evaluate, "evaluate_checkpoint"),
+    (["eval", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.evaluation.evaluate, "evaluate_checkpoint"),
     (["visualize", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
-    (["drive", "--policy", "expert"], pfp_rl.drive, "drive"),
+    (["drive", "--policy", "expert"], pfp_rl.evaluation.drive, "drive"),
     (["collect", "--scenario", "highway", "--episodes", "1"], pfp_rl.data, "collect_expert_data"),
     (["imitate", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
     (["demo", "--quick"], pfp_rl.demo, "run_demo"),

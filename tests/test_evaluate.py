@@ -9,7 +9,7 @@ import torch
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
-from pfp_rl.evaluate import evaluate, format_markdown, repeat_frame, write_report
+from pfp_rl.evaluation.evaluate import evaluate, format_markdown, repeat_frame, write_report
 from pfp_rl.model import build_model
 from pfp_rl.synthetic import random_batch
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -11,20 +12,25 @@ import pfp_rl
 import pfp_rl.envs
 
 
-SHADOWED = {"visualize"}
-"""Functions named like the module that defines them: once ``pfp_rl.training.loop`` (the module) is imported, the
-import system sets the package's attribute to the module (issue 16 renames the modules)."""
-
-
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(strict=True, reason="issue 16: the module shadows the function"))
-    if n in SHADOWED else n for n in pfp_rl.__all__
-])
+@pytest.mark.parametrize("name", pfp_rl.__all__)
 def test_every_public_name_is_the_object_its_module_defines(name):
     module = importlib.import_module(pfp_rl._EXPORTS[name])
     expected = module if name == "metrics" else getattr(module, name)
     assert getattr(pfp_rl, name) is expected
     assert name == "metrics" or expected.__module__.startswith("pfp_rl.")
+
+
+@pytest.mark.parametrize("package", ["pfp_rl", "pfp_rl.envs", "pfp_rl.training", "pfp_rl.evaluation"])
+def test_no_exported_name_is_shadowed_by_a_submodule(package):
+    # issue 16: after `import pfp_rl.train`, `pfp_rl.train` was the module, not the function
+    module = importlib.import_module(package)
+    submodules = {p.stem for p in Path(module.__file__).parent.iterdir() if p.suffix == ".py" or p.is_dir()}
+    for name in module.__all__:
+        importlib.import_module(module._EXPORTS[name])
+        shadowed = name in submodules and module._EXPORTS[name] != f"{package}.{name}"
+        assert not shadowed, f"{package}.{name} names both an export and a submodule"
+        value = getattr(module, name)
+        assert value is importlib.import_module(module._EXPORTS[name]) or name == getattr(value, "__name__", name)
 
 
 def test_unknown_name_lists_the_public_ones():

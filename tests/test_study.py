@@ -60,7 +60,7 @@ def _results(report: dict) -> dict:
 
 
 def test_constant_motion_stands_beside_repeat_frame_and_older_studies_render_dashes():
-    from pfp_rl.evaluate import evaluate
+    from pfp_rl.evaluation.evaluate import evaluate
     from pfp_rl.model import build_model
     from pfp_rl.synthetic import random_batch
 

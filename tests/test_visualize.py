@@ -14,12 +14,12 @@ from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.metrics import epe_per_image, iou, silog_per_image
 from pfp_rl.model import build_model
-from pfp_rl.palette import (CLASS_COLOURS, INVALID_COLOUR, INVALID_LABEL, PALETTE, class_palette, colour_classes,
+from pfp_rl.evaluation.palette import (CLASS_COLOURS, INVALID_COLOUR, INVALID_LABEL, PALETTE, class_palette, colour_classes,
                             legend_entries, legend_handles)
 from pfp_rl.synthetic import random_batch
-from pfp_rl.visualize import (colour_depth, colour_flow, depth_colour_bar, flow_wheel, sequence_panels,
+from pfp_rl.evaluation.pictures import (colour_depth, colour_flow, depth_colour_bar, flow_wheel, sequence_panels,
                               visualize)
-from pfp_rl import visualize as visualize_module
+from pfp_rl.evaluation import pictures as visualize_module
 
 matplotlib.use("Agg")
 CFG = PFPConfig.preset("debug")

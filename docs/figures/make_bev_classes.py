@@ -1,7 +1,7 @@
 """Draws docs/figures/bev_classes.png, the README's picture of the labels: one frame per scenario.
 
 Rows: roundabout, intersection, highway, merge (the expert after a few seconds of driving). Columns:
-the model's input pixels, the segmentation in pfp_rl.palette's colours, the depth on visualize's
+the model's input pixels, the segmentation in pfp_rl.evaluation.palette's colours, the depth on visualize's
 scale (near = bright; not visible in the invalid colour); the legend and the colour bar below.
 
     python docs/figures/make_bev_classes.py
@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.envs.highway import make_highway_env  # noqa: E402
-from pfp_rl.palette import colour_classes, legend_handles  # noqa: E402
-from pfp_rl.visualize import colour_depth, depth_colour_bar  # noqa: E402
+from pfp_rl.evaluation.palette import colour_classes, legend_handles  # noqa: E402
+from pfp_rl.evaluation.pictures import colour_depth, depth_colour_bar  # noqa: E402
 
 SCENARIOS = ("roundabout", "intersection", "highway", "merge")
 MAX_DEPTH = 60.0

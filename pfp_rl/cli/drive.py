@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 
 from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_int, writable_folder
-from pfp_rl.drive import POLICIES
+from pfp_rl.evaluation.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
 
 
@@ -41,7 +41,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.drive import drive, format_table, write_results
+    from pfp_rl.evaluation.drive import drive, format_table, write_results
 
     from pfp_rl.cli.defaults import checkpoint_or_default
 

@@ -40,7 +40,7 @@ def default_out(checkpoint: str, name: str = "eval") -> Path:
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.training.distributed import default_device
-    from pfp_rl.evaluate import evaluate_checkpoint, format_markdown, write_report
+    from pfp_rl.evaluation.evaluate import evaluate_checkpoint, format_markdown, write_report
 
     apply_threads(args.threads)
     args.device = checked_device(args.device)

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.training.distributed import default_device
     from pfp_rl.sources import fixed_batches
-    from pfp_rl.visualize import visualize
+    from pfp_rl.evaluation.pictures import visualize
 
     apply_threads(args.threads)
     args.device = checked_device(args.device)

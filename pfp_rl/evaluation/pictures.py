@@ -8,14 +8,14 @@ the present distribution (segmentation, depth, flow each). Beside every future r
 against the truth over the N_f future frames, as ``pfp-rl eval`` computes it (mean IoU pooled over
 the frames, SILog and EPE per frame then averaged), and Repeat frame's, in green where the row beats
 Repeat frame and red where it does not. On the right are the keys: the class legend
-(:mod:`pfp_rl.palette`), the depth colour bar in metres and the flow colour wheel. The title holds
+(:mod:`pfp_rl.evaluation.palette`), the depth colour bar in metres and the flow colour wheel. The title holds
 the present distribution's differential entropy. ``sequence_<i>.gif`` animates the same over time,
 with titled panels, the time of each frame and the scores.
 
-Colours: segmentation in the palette of :mod:`pfp_rl.palette`; depth log-scaled from 0.5 m to the
+Colours: segmentation in the palette of :mod:`pfp_rl.evaluation.palette`; depth log-scaled from 0.5 m to the
 sequence's farthest visible depth, near = bright, one scale for truth and predictions; flow hue =
 direction, saturation = magnitude (white = still), one scale. Pixels where the truth has no value
-(depth not visible, flow invalid) are drawn in ``pfp_rl.palette.INVALID_COLOUR``, in the truth and in
+(depth not visible, flow invalid) are drawn in ``pfp_rl.evaluation.palette.INVALID_COLOUR``, in the truth and in
 every prediction: a prediction is shown where it is scored.
 """
 from __future__ import annotations
@@ -28,11 +28,12 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from pfp_rl import keys, video
+from pfp_rl import keys
+from pfp_rl.evaluation import video
 from pfp_rl.baselines import constant_motion, repeat_frame
 from pfp_rl.metrics import PERCEPTION_TASKS, differential_entropy, epe_per_image, iou, silog_per_image
 from pfp_rl.model import PFPModel
-from pfp_rl.palette import INVALID_COLOUR, colour_classes, legend_handles
+from pfp_rl.evaluation.palette import INVALID_COLOUR, colour_classes, legend_handles
 
 __all__ = ["MIN_DEPTH", "colour_depth", "colour_flow", "flow_wheel", "depth_colour_bar", "future_scores",
            "score_note", "sequence_panels", "visualize"]

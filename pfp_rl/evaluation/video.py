@@ -2,7 +2,7 @@
 
 A frame is built from RGB panels [h, w, 3] uint8: :func:`titled` puts a title above a panel,
 :func:`row` and :func:`column` lay panels out with white gaps, :func:`text_line` writes a caption
-and :func:`legend_strip` the class legend of :mod:`pfp_rl.palette`. :func:`write_gif` saves the
+and :func:`legend_strip` the class legend of :mod:`pfp_rl.evaluation.palette`. :func:`write_gif` saves the
 frames with one global palette: the class colours, the invalid colour and the text colours stay
 exact, the remaining entries are a median cut of the frames, without dithering.
 
@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image, ImageDraw, ImageFont
 
-from pfp_rl.palette import INVALID_COLOUR, PALETTE, class_palette, legend_entries
+from pfp_rl.evaluation.palette import INVALID_COLOUR, PALETTE, class_palette, legend_entries
 
 __all__ = ["BACKGROUND", "TEXT", "ALERT", "LINE_HEIGHT", "text_line", "text_width", "titled", "row", "column",
            "upscale", "panel_upscale", "legend_strip", "write_gif"]

@@ -33,13 +33,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from torchrl.envs.utils import step_mdp
 
-from pfp_rl import keys, video
+from pfp_rl import keys
+from pfp_rl.evaluation import video
 from pfp_rl.training.checkpoint import load_model
 from pfp_rl.envs.highway import make_highway_env
 from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
 from pfp_rl.model import PFPModel
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, with_init_tracker
-from pfp_rl.palette import PALETTE, colour_classes
+from pfp_rl.evaluation.palette import PALETTE, colour_classes
 
 POLICIES: tuple[str, ...] = ("expert", "imitation", "plan")
 PolicyName = Literal["expert", "imitation", "plan"]

@@ -1,0 +1,30 @@
+"""Evaluation: the paper's tables (:mod:`~pfp_rl.evaluation.evaluate`), pictures of sampled futures
+(:mod:`~pfp_rl.evaluation.pictures`, with one class :mod:`~pfp_rl.evaluation.palette` and labelled GIFs,
+:mod:`~pfp_rl.evaluation.video`) and closed-loop driving in highway-env (:mod:`~pfp_rl.evaluation.drive`).
+
+The names below are imported on first use, so ``import pfp_rl.evaluation`` loads neither matplotlib nor
+highway-env until a name needs them.
+
+Examples:
+    >>> from pfp_rl.evaluation import evaluate_checkpoint, visualize   # doctest: +SKIP
+    >>> from pfp_rl.evaluation.drive import drive                      # doctest: +SKIP
+
+A name is never exported where a submodule has it (``drive``, ``evaluate``): importing the submodule would
+replace the package's attribute with the module.
+"""
+from __future__ import annotations
+
+from pfp_rl.lazy import lazy_exports
+
+_EXPORTS: dict[str, str] = {
+    "evaluate_checkpoint": "pfp_rl.evaluation.evaluate",
+    "visualize": "pfp_rl.evaluation.pictures",
+    "colour_classes": "pfp_rl.evaluation.palette",
+    "legend_handles": "pfp_rl.evaluation.palette",
+    "write_gif": "pfp_rl.evaluation.video",
+    "format_table": "pfp_rl.evaluation.drive",
+    "EpisodeResult": "pfp_rl.evaluation.drive",
+}
+
+__all__ = sorted(_EXPORTS)
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
