@@ -4,7 +4,7 @@ Per scenario, both candidates run interleaved in one process on the same seeds a
 timed sample covering ``--frames`` frames (medians over repeats):
 
 * ``plain``: highway-env's own env with its default observation, stepped with a constant action;
-* ``labels``: our expert episode (:func:`pfp_rl.data.collect_episode`): expert ego, bird's-eye
+* ``labels``: our expert episode (:func:`pfp_rl.data.dataset.collect_episode`): expert ego, bird's-eye
   pixels, segmentation, depth and flow through the torchrl env, into the stored frame layout
   (what ``pfp-rl collect`` does per worker).
 
@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import base_parser, interleaved, parse, print_table, repeats_of, write_json  # noqa: E402
-from pfp_rl.data import collect_episode  # noqa: E402
+from pfp_rl.data.dataset import collect_episode  # noqa: E402
 from pfp_rl.envs.scenarios import SCENARIOS, get_scenario  # noqa: E402
 
 DEFAULT_SCENARIOS = ("highway", "intersection", "roundabout")

@@ -21,9 +21,9 @@ _EXPORTS: dict[str, str] = {
     "metrics": "pfp_rl.metrics",
     # driving world and data
     "make_highway_env": "pfp_rl.envs.highway",
-    "collect_expert_data": "pfp_rl.data",
-    "load_expert_data": "pfp_rl.data",
-    "SequenceSampler": "pfp_rl.sampling",
+    "collect_expert_data": "pfp_rl.data.dataset",
+    "load_expert_data": "pfp_rl.data.dataset",
+    "SequenceSampler": "pfp_rl.data.sampling",
     # imagination, planning and driving
     "PFPWorldModelEnv": "pfp_rl.envs.world_model",
     "SceneReward": "pfp_rl.envs.world_model",

@@ -15,11 +15,11 @@ and so on until the episode ends. Each take-over is stored as one episode of the
 T - 1 frames the policy drove (the context), then the expert's frames. Every window's present frame
 is therefore one the expert drove from (the first one the state the policy reached) and its control
 targets, the speed and steering of the next N_c frames, are the expert's: its labels of the states
-the policy visits. The frames have the layout of expert data (:mod:`pfp_rl.data`), so training
+the policy visits. The frames have the layout of expert data (:mod:`pfp_rl.data.dataset`), so training
 mixes them with the expert's datasets as they are (``pfp-rl imitate --data EXPERT DAGGER``).
 
 Examples:
-    >>> from pfp_rl.data import collect_expert_data   # doctest: +SKIP
+    >>> from pfp_rl.data.dataset import collect_expert_data   # doctest: +SKIP
     >>> collect_expert_data("data/dagger1", "intersection", 10, seed=60000,
     ...                     dagger=DaggerSettings("pfp_rl/assets/cpu.pt"))   # doctest: +SKIP
 """

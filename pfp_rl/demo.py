@@ -58,7 +58,7 @@ DEMO_SIZES = {
 
 def _collect(path: Path, scenario: str, episodes: int, *, seed: int, size: DemoSize, image_size, workers: int,
              progress: bool) -> None:
-    from pfp_rl.data import MANIFEST, collect_expert_data, read_manifest
+    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, read_manifest
 
     have = read_manifest(path)["episodes"] if (path / MANIFEST).exists() else 0
     if have >= episodes:
@@ -133,7 +133,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
 
     start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
     from pfp_rl.training.checkpoint import load_model
-    from pfp_rl.sources import fixed_batches
+    from pfp_rl.data.sources import fixed_batches
 
     model = load_model(ckpt, device=device)
     batches = fixed_batches(test_paths, model.config, sequences=size.pictures, batch_size=size.pictures, seed=7)

@@ -6,7 +6,7 @@ can be trained on its own on more expert data (DAgger's take-overs, :mod:`pfp_rl
 changing a single prediction of the world model: :func:`fit_control_head` updates only
 ``model.parts["control"]``, with torchrl's :class:`~pfp_rl.losses.ConditionalImitationLoss` on
 :meth:`~pfp_rl.model.PFPModel.control_actor` and windows of T + N_c - 1 frames (all the control
-loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.sources.MixedSequenceSource`).
+loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.data.sources.MixedSequenceSource`).
 
 Examples:
     >>> from pfp_rl.training.checkpoint import load_model   # doctest: +SKIP
@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from pfp_rl import keys
 from pfp_rl.losses import ConditionalImitationLoss
 from pfp_rl.model import PFPModel
-from pfp_rl.sources import MixedSequenceSource, Paths, open_datasets
+from pfp_rl.data.sources import MixedSequenceSource, Paths, open_datasets
 
 
 @dataclass

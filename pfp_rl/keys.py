@@ -1,7 +1,7 @@
 """Every TensorDict key pfp_rl reads or writes, defined once.
 
 Stored per time step in the expert replay buffer (sampled as ``[B, S]`` and then
-viewed as batch ``[B]`` with time as the first feature dim, see ``pfp_rl.data``):
+viewed as batch ``[B]`` with time as the first feature dim, see ``pfp_rl.data.dataset``):
 
 ==============================  ===========  ==========================================
 key                             dtype        shape per step

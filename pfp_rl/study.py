@@ -3,9 +3,9 @@
 :func:`run_study` is what ``pfp-rl study`` and ``benchmarks/study.py`` run. It
 
 1. collects an expert training set and a held-out test set on disjoint seeds, one dataset per
-   scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data`);
+   scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data.dataset`);
 2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.training.loop.train`) on the mixed
-   training sets (:class:`pfp_rl.sources.MixedSequenceSource`);
+   training sets (:class:`pfp_rl.data.sources.MixedSequenceSource`);
 3. evaluates it on fixed test windows (:func:`pfp_rl.evaluation.evaluate.evaluate`: Tables 1, 2, 4) and records
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
 4. drives the best imitation policy and the planner closed-loop next to the expert
@@ -17,7 +17,7 @@
 Everything lands under one study folder::
 
     OUT/study.json                        settings, data sizes, machine, one entry per invocation
-    OUT/data/{train,test}/<scenario>/     expert datasets (pfp_rl.data)
+    OUT/data/{train,test}/<scenario>/     expert datasets (pfp_rl.data.dataset)
     OUT/perception/perception.pt          the perception pre-trained once for every variant
     OUT/runs/<variant>/                   a pfp_rl.training.loop run folder, plus done.json when evaluated
     OUT/drive/<policy>.json               closed-loop results
@@ -73,7 +73,7 @@ __all__ = [
 def _collect(path: Path, scenario: str, episodes: int, *, seed: int, settings: StudySettings,
              image_size: tuple[int, int]) -> dict:
     """The dataset at ``path`` with at least ``episodes`` episodes; continues an interrupted one."""
-    from pfp_rl.data import MANIFEST, collect_expert_data, load_expert_data
+    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, load_expert_data
 
     kwargs = dict(image_size=image_size, duration=settings.duration, workers=settings.workers, progress=False)
     if (path / MANIFEST).exists():
@@ -107,7 +107,7 @@ def prepare_data(settings: StudySettings, root: Path, config: PFPConfig) -> dict
 
 def fixed_test_windows(root: Path, config: PFPConfig, settings: StudySettings) -> dict[str, list]:
     """The fixed test windows of each scenario (uniform, reproducible from the study seed)."""
-    from pfp_rl.sources import fixed_batches
+    from pfp_rl.data.sources import fixed_batches
 
     return {scenario: fixed_batches([root / "test" / scenario], config, sequences=settings.test_sequences,
                                     batch_size=settings.eval_batch_size, seed=settings.seed + 1234)
@@ -150,7 +150,7 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, save_perception
     from pfp_rl.model import build_model
     from pfp_rl.training.pretrain import pretrain_perception
-    from pfp_rl.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.data.sources import MixedSequenceSource, open_datasets
 
     config = settings.base_config()
     path = out / "perception" / PERCEPTION_CHECKPOINT
@@ -172,7 +172,7 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
     from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
     from pfp_rl.evaluation.evaluate import evaluate
     from pfp_rl.model import parameter_counts
-    from pfp_rl.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.data.sources import MixedSequenceSource, open_datasets
     from pfp_rl.training.loop import train
 
     config = variant.config(settings.base_config())

@@ -1,6 +1,6 @@
 """Random batches with the shapes and dtypes of real samples, for smoke tests and benchmarks.
 
-They carry no driving signal: train on data from :mod:`pfp_rl.data`.
+They carry no driving signal: train on data from :mod:`pfp_rl.data.dataset`.
 """
 from __future__ import annotations
 

@@ -11,7 +11,7 @@ from pfp_rl.training.checkpoint import save_checkpoint
 from pfp_rl.cli import main
 from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
 from pfp_rl.config import PFPConfig
-from pfp_rl.data import MANIFEST
+from pfp_rl.data.dataset import MANIFEST
 from pfp_rl.model import build_model
 
 

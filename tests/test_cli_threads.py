@@ -5,7 +5,7 @@ import pytest
 import torch
 
 import pfp_rl.training.checkpoint
-import pfp_rl.data
+import pfp_rl.data.dataset
 import pfp_rl.demo
 import pfp_rl.evaluation.drive
 import pfp_rl.evaluation.evaluate
@@ -51,7 +51,7 @@ def test_every_sub_command_that_runs_torch_has_threads():
     (["eval", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.evaluation.evaluate, "evaluate_checkpoint"),
     (["visualize", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
     (["drive", "--policy", "expert"], pfp_rl.evaluation.drive, "drive"),
-    (["collect", "--scenario", "highway", "--episodes", "1"], pfp_rl.data, "collect_expert_data"),
+    (["collect", "--scenario", "highway", "--episodes", "1"], pfp_rl.data.dataset, "collect_expert_data"),
     (["imitate", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
     (["demo", "--quick"], pfp_rl.demo, "run_demo"),
 ])

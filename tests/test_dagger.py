@@ -15,7 +15,7 @@ from pfp_rl import keys
 from pfp_rl.training.checkpoint import load_model, save_checkpoint
 from pfp_rl.config import PFPConfig
 from pfp_rl.dagger import DaggerSettings, expert_runs, split_takeovers
-from pfp_rl.data import collect_expert_data, load_expert_data
+from pfp_rl.data.dataset import collect_expert_data, load_expert_data
 from pfp_rl.envs.bev import BEVSpec
 from pfp_rl.envs.expert import ExpertVehicle, RecordedVehicle
 from pfp_rl.envs.scenarios import DrivingSession

@@ -13,10 +13,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-import pfp_rl.data as data
+import pfp_rl.data.dataset as data
 from pfp_rl import keys
-from pfp_rl.data import MANIFEST, collect_episode, collect_expert_data, load_expert_data
-from pfp_rl.sampling import SequenceSampler, balancing_weights
+from pfp_rl.data.dataset import MANIFEST, collect_episode, collect_expert_data, load_expert_data
+from pfp_rl.data.sampling import SequenceSampler, balancing_weights
 
 SMALL = dict(image_size=(16, 16), duration=8, progress=False)
 

@@ -20,11 +20,11 @@ from pathlib import Path
 import pytest
 import torch
 
-import pfp_rl.data as data
+import pfp_rl.data.dataset as data
 from pfp_rl.training.checkpoint import load_checkpoint, load_model
 from pfp_rl.cli import main
 from pfp_rl.config import PFPConfig
-from pfp_rl.data import collect_expert_data, load_expert_data, read_manifest
+from pfp_rl.data.dataset import collect_expert_data, load_expert_data, read_manifest
 from pfp_rl.training.distributed import weights_digest
 from pfp_rl.synthetic import random_batch
 from pfp_rl.training.loop import train
@@ -37,7 +37,7 @@ SETTINGS = dict(image_size=(16, 16), duration=4, progress=False)
 # no exception, no finally, no flush.
 COLLECT = textwrap.dedent(f"""
     import os, sys
-    import pfp_rl.data as data
+    import pfp_rl.data.dataset as data
     out, point, nth = sys.argv[1], sys.argv[2], int(sys.argv[3])
     calls = [0]
 
@@ -173,7 +173,7 @@ def test_a_real_disk_filled_by_another_process_is_an_error_not_a_crash(tmp_path)
     try:
         script = textwrap.dedent(f"""
             import shutil
-            import pfp_rl.data as data
+            import pfp_rl.data.dataset as data
             check = data._check_free_space
             def check_then_fill(path, settings, **kwargs):  # passes, then another process fills the disk
                 check(path, settings, **kwargs)

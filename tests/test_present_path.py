@@ -202,7 +202,7 @@ def test_rigid_flow_field_translation_and_rotation():
 def test_rigid_flow_fits_the_static_scene_of_real_labels(tmp_path):
     # The premise of the rigid head: in the ego's view the static world moves rigidly. Fit (angle, dx, dy)
     # to the road pixels' flow labels of a real turning episode by least squares; the fit leaves < 0.1 px.
-    from pfp_rl.data import collect_expert_data, load_expert_data
+    from pfp_rl.data.dataset import collect_expert_data, load_expert_data
     from pfp_rl.envs.bev import ROAD
 
     collect_expert_data(tmp_path / "d", "intersection", 1, seed=1, image_size=(32, 32), duration=4, progress=False)

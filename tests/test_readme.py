@@ -22,7 +22,7 @@ def python_blocks() -> list[str]:
 
 def _collect_intersection(folder: Path) -> None:
     """What the README's ``pfp-rl collect`` command writes before its loading snippet, only smaller."""
-    from pfp_rl.data import collect_expert_data
+    from pfp_rl.data.dataset import collect_expert_data
 
     collect_expert_data(folder / "data" / "intersection", "intersection", 1, seed=0, duration=4.0, progress=False)
 

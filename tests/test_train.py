@@ -15,7 +15,7 @@ from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, l
 from pfp_rl.config import PFPConfig
 from pfp_rl.training.distributed import weights_digest
 from pfp_rl.model import build_model
-from pfp_rl.sources import check_dataset
+from pfp_rl.data.sources import check_dataset
 from pfp_rl.synthetic import random_batch
 from pfp_rl.training.loop import TrainingDiverged, sample_diversity, train
 

@@ -53,7 +53,7 @@ def add_parser(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from pfp_rl.dagger import DaggerSettings
-    from pfp_rl.data import collect_expert_data
+    from pfp_rl.data.dataset import collect_expert_data
 
     apply_threads(args.threads)
     get_scenario(args.scenario)

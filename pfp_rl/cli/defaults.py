@@ -29,7 +29,7 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
         return list(data)
     from pfp_rl.training.checkpoint import load_checkpoint
     from pfp_rl.config import PFPConfig
-    from pfp_rl.data import MANIFEST, collect_expert_data, read_manifest
+    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, read_manifest
 
     config = PFPConfig.from_dict(load_checkpoint(checkpoint)["config"])
     path = out / "data" / scenario

@@ -34,7 +34,7 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.training.checkpoint import load_model
     from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
     from pfp_rl.training.distributed import default_device
-    from pfp_rl.sources import fixed_batches
+    from pfp_rl.data.sources import fixed_batches
     from pfp_rl.evaluation.pictures import visualize
 
     apply_threads(args.threads)

@@ -1,7 +1,7 @@
 """highway-env scenarios and one driving session: gym env + expert or recorded ego + rasteriser.
 
 :class:`DrivingSession` is the numpy core shared by the torchrl env (:mod:`pfp_rl.envs.highway`)
-and the data collection (:mod:`pfp_rl.data`): reset and step give per-frame records of pixels,
+and the data collection (:mod:`pfp_rl.data.dataset`): reset and step give per-frame records of pixels,
 labels and controls. No torch here.
 """
 from __future__ import annotations

@@ -212,7 +212,7 @@ def evaluate_checkpoint(
 ) -> dict:
     """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`."""
     from pfp_rl.training.checkpoint import load_model
-    from pfp_rl.sources import fixed_batches
+    from pfp_rl.data.sources import fixed_batches
 
     model = load_model(checkpoint, device=device)
     batches = fixed_batches(data if isinstance(data, list) else [data], model.config, sequences=sequences,

@@ -62,7 +62,7 @@ __all__ = ["train", "TrainResult", "TrainingDiverged", "LOSS_NAMES", "sample_div
 
 LOSS_NAMES = ("loss_segmentation", "loss_depth", "loss_flow", "loss_kl", "loss_control")
 Sampler = Callable[[], TensorDictBase]
-"""Returns one training batch ``[B]`` with entries ``[B, S, ...]`` (``pfp_rl.data``'s sequence sampler)."""
+"""Returns one training batch ``[B]`` with entries ``[B, S, ...]`` (``pfp_rl.data.dataset``'s sequence sampler)."""
 
 
 class TrainingDiverged(FloatingPointError):
@@ -199,7 +199,7 @@ def train(
             grad clip, pre-training steps, eval / checkpoint / log intervals, seed).
         sample: a batch source (returns ``[B]`` batches of ``S = T + N_f`` frames). Give this, or
             ``data``: one or more dataset folders written by ``pfp-rl collect``, each rank reading
-            them with its own balanced sequence sampler (:mod:`pfp_rl.sources`).
+            them with its own balanced sequence sampler (:mod:`pfp_rl.data.sources`).
         eval_batches: held-out batches for the periodic evaluation; or ``eval_data`` (a buffer
             folder); with neither, batches held out from ``data`` (or drawn once from ``sample``).
         out: the run folder.
@@ -233,7 +233,7 @@ def train(
 
 def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_batches, eval_sequences: int):
     """The training batch source and the fixed evaluation batches."""
-    from pfp_rl.sources import MixedSequenceSource, fixed_batches, open_datasets
+    from pfp_rl.data.sources import MixedSequenceSource, fixed_batches, open_datasets
 
     d, tc = config.data, config.train
     if sample is None:

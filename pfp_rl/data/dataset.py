@@ -13,10 +13,10 @@ collection keeps every completed episode; the manifest's frame count is authorit
 manifest holds a SHA-256 of each episode's stored content (``episode_checksums``), verified on every
 load, and the storage's disk blocks are reserved when its files are created, so a disk that fills up
 during a collection raises an ``OSError`` instead of crashing the writer
-(:mod:`pfp_rl.reserved_storage`).
+(:mod:`pfp_rl.data.reserved_storage`).
 
 Examples:
-    >>> from pfp_rl.data import collect_expert_data, load_expert_data   # doctest: +SKIP
+    >>> from pfp_rl.data.dataset import collect_expert_data, load_expert_data   # doctest: +SKIP
     >>> collect_expert_data("data/demo", "intersection", episodes=2, image_size=(32, 32))  # doctest: +SKIP
     >>> buffer, manifest = load_expert_data("data/demo")                 # doctest: +SKIP
 """
@@ -41,7 +41,7 @@ from pfp_rl.envs.bev import CLASSES
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario, make_gym_env, time_limit_frames
-from pfp_rl.reserved_storage import ReservedMemmapStorage, reserve_files
+from pfp_rl.data.reserved_storage import ReservedMemmapStorage, reserve_files
 
 MANIFEST = "manifest.json"
 STORAGE = "storage"

@@ -1,6 +1,6 @@
 """Batch sources over one or more expert datasets, checked against a model config.
 
-Training and evaluation read datasets written by :func:`pfp_rl.data.collect_expert_data` (one
+Training and evaluation read datasets written by :func:`pfp_rl.data.dataset.collect_expert_data` (one
 scenario per folder). :func:`open_datasets` loads them and checks resolution, label classes,
 commands and episode length against the config. :class:`MixedSequenceSource` draws
 ``[B]`` batches of ``S = T + N_f``-frame windows from all of them (each row from one dataset, chosen
@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 
 from pfp_rl.config import PFPConfig
-from pfp_rl.sampling import SequenceWindowSampler
+from pfp_rl.data.sampling import SequenceWindowSampler
 
 __all__ = ["Dataset", "open_datasets", "check_dataset", "MixedSequenceSource", "fixed_batches"]
 
@@ -84,7 +84,7 @@ def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset
 def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | None = None) -> list[Dataset]:
     """Load and check each dataset folder (one path or several) for windows of ``sequence_length``
     frames (default ``S = T + N_f``)."""
-    from pfp_rl.data import load_expert_data
+    from pfp_rl.data.dataset import load_expert_data
 
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]

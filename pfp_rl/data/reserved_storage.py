@@ -9,7 +9,7 @@ no message. Reserving every block when the files are created (``posix_fallocate`
 Examples:
     >>> import torch, tempfile
     >>> from tensordict import TensorDict
-    >>> from pfp_rl.reserved_storage import ReservedMemmapStorage
+    >>> from pfp_rl.data.reserved_storage import ReservedMemmapStorage
     >>> storage = ReservedMemmapStorage(4, scratch_dir=tempfile.mkdtemp())
     >>> storage.set(torch.arange(2), TensorDict({"x": torch.ones(2, 3)}, [2]))
     >>> storage.get(torch.arange(2))["x"].sum().item()

@@ -9,7 +9,7 @@ such a point mass gets the width of an average bin instead of zero, so it is nei
 over-sampled.
 
 Examples:
-    >>> from pfp_rl.data import load_expert_data                        # doctest: +SKIP
+    >>> from pfp_rl.data.dataset import load_expert_data                        # doctest: +SKIP
     >>> buffer, manifest = load_expert_data("data/intersection")        # doctest: +SKIP
     >>> batch = SequenceSampler(buffer, sequence_length=15, batch_size=8,
     ...                         present_index=4, balanced=True, seed=0).sample()  # doctest: +SKIP
@@ -143,7 +143,7 @@ class SequenceSampler:
     """Batches of sequences from an expert buffer (or a dataset path).
 
     Args:
-        buffer: a replay buffer from :func:`pfp_rl.data.load_expert_data`, or its path.
+        buffer: a replay buffer from :func:`pfp_rl.data.dataset.load_expert_data`, or its path.
         sequence_length: S = T + N_f frames per row.
         batch_size: B rows per batch.
         balanced: weight windows by the paper's steering / speed balancing.
@@ -157,7 +157,7 @@ class SequenceSampler:
     def __init__(self, buffer, *, sequence_length: int, batch_size: int, balanced: bool = True,
                  present_index: int = 0, seed: int = 0, steering_bins: int = 10, speed_bins: int = 5) -> None:
         if not isinstance(buffer, TensorDictReplayBuffer):
-            from pfp_rl.data import load_expert_data
+            from pfp_rl.data.dataset import load_expert_data
 
             buffer, _ = load_expert_data(buffer)
         if not isinstance(batch_size, int) or batch_size < 1:
