@@ -32,8 +32,8 @@ from pfp_rl.envs.bev import CLASSES  # noqa: E402
 from pfp_rl.evaluation.evaluate import evaluate  # noqa: E402
 from pfp_rl.metrics import auroc, iou  # noqa: E402
 from pfp_rl.data.sources import fixed_batches  # noqa: E402
-from pfp_rl.study import default_checkpoint, entropy_records  # noqa: E402
-from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS  # noqa: E402
+from pfp_rl.study.run import default_checkpoint, entropy_records  # noqa: E402
+from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS  # noqa: E402
 from pfp_rl.training.loop import sample_diversity  # noqa: E402
 
 ROWS = {"repeat_frame": "Repeat frame", "constant_motion": "Constant motion", "sample": "Ours (sample)"}

@@ -3,7 +3,7 @@
     python benchmarks/study.py --quick     # smoke test (~2 min)
     python benchmarks/study.py             # full cpu-preset study -> docs/RESULTS.md (resumable)
 
-All flags are those of ``pfp-rl study --help``; the logic lives in ``pfp_rl/study.py``.
+All flags are those of ``pfp-rl study --help``; the logic lives in ``pfp_rl/study/run.py``.
 """
 from __future__ import annotations
 

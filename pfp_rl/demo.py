@@ -124,7 +124,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     md, js = write_report(report, run_dir / "eval")
     shipped = None
     if not quick:  # a few minutes of training are not the shipped hour: show both, on the same windows
-        from pfp_rl.study import default_checkpoint
+        from pfp_rl.study.run import default_checkpoint
 
         shipped = evaluate_checkpoint(default_checkpoint("model"), test_paths, sequences=size.eval_sequences,
                                       batch_size=8, num_samples=4, device=device)

@@ -128,7 +128,7 @@ def test_flipped_bytes_in_the_weights_are_caught_by_the_checksum(tmp_path, debug
 
 
 def test_shipped_checkpoints_carry_a_checksum():
-    from pfp_rl.study import default_checkpoint
+    from pfp_rl.study.run import default_checkpoint
 
     for role in ("model", "planner"):
         payload = load_checkpoint(default_checkpoint(role))

@@ -5,8 +5,8 @@ import json
 
 import pytest
 
-import pfp_rl.study
-import pfp_rl.study_settings
+import pfp_rl.study.run
+import pfp_rl.study.settings
 from pfp_rl.training.checkpoint import save_checkpoint
 from pfp_rl.cli import main
 from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
@@ -20,9 +20,9 @@ def shipped(tmp_path, monkeypatch):
     """A debug model installed as the shipped default checkpoint."""
     assets = tmp_path / "assets"
     assets.mkdir()
-    save_checkpoint(assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"], model=build_model("debug"), rng=False)
-    monkeypatch.setattr(pfp_rl.study_settings, "ASSETS", assets)
-    return assets / pfp_rl.study.DEFAULT_CHECKPOINTS["model"]
+    save_checkpoint(assets / pfp_rl.study.run.DEFAULT_CHECKPOINTS["model"], model=build_model("debug"), rng=False)
+    monkeypatch.setattr(pfp_rl.study.settings, "ASSETS", assets)
+    return assets / pfp_rl.study.run.DEFAULT_CHECKPOINTS["model"]
 
 
 def test_an_explicit_checkpoint_wins(shipped):
@@ -31,7 +31,7 @@ def test_an_explicit_checkpoint_wins(shipped):
 
 
 def test_no_shipped_checkpoint_says_what_to_pass(tmp_path, monkeypatch):
-    monkeypatch.setattr(pfp_rl.study_settings, "ASSETS", tmp_path)
+    monkeypatch.setattr(pfp_rl.study.settings, "ASSETS", tmp_path)
     with pytest.raises(FileNotFoundError, match="Pass --checkpoint CKPT"):
         checkpoint_or_default(None, "planner")
 

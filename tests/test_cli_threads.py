@@ -9,7 +9,7 @@ import pfp_rl.data.dataset
 import pfp_rl.demo
 import pfp_rl.evaluation.drive
 import pfp_rl.evaluation.evaluate
-import pfp_rl.study
+import pfp_rl.study.run
 import pfp_rl.training.loop
 from pfp_rl.cli import SUBCOMMANDS, main, subcommand_parsers
 
@@ -65,7 +65,7 @@ def test_threads_are_set_before_the_work_starts(argv, module, work, threads_at_w
 
 def test_study_passes_threads_to_each_process(monkeypatch):
     settings = []
-    monkeypatch.setattr(pfp_rl.study, "run_study", lambda s, **kwargs: settings.append(s))
+    monkeypatch.setattr(pfp_rl.study.run, "run_study", lambda s, **kwargs: settings.append(s))
     assert main(["study", "--quick", "--threads", "3"]) == 0 and settings[0].threads == 3
     assert main(["study", "--no-ship", "--threads", "0"]) == 0 and settings[1].threads is None  # torch's default
 

@@ -20,7 +20,8 @@ def test_every_public_name_is_the_object_its_module_defines(name):
     assert name == "metrics" or expected.__module__.startswith("pfp_rl.")
 
 
-@pytest.mark.parametrize("package", ["pfp_rl", "pfp_rl.data", "pfp_rl.envs", "pfp_rl.training", "pfp_rl.evaluation"])
+@pytest.mark.parametrize("package", ["pfp_rl", "pfp_rl.data", "pfp_rl.envs", "pfp_rl.training", "pfp_rl.evaluation",
+                                     "pfp_rl.study"])
 def test_no_exported_name_is_shadowed_by_a_submodule(package):
     # issue 16: after `import pfp_rl.train`, `pfp_rl.train` was the module, not the function
     module = importlib.import_module(package)

@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, TEMPORAL_MODELS, PFPConfig
-from pfp_rl.study import StudySettings
-from pfp_rl.study_variants import PAPER_ABLATIONS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE4, study_variants
-from pfp_rl.study_report import render_report
-from pfp_rl.study_tables import build_tables
+from pfp_rl.study.run import StudySettings
+from pfp_rl.study.variants import PAPER_ABLATIONS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE4, study_variants
+from pfp_rl.study.report import render_report
+from pfp_rl.study.tables import build_tables
 
 TABLE_HEADINGS = ("## Table 1", "## Table 2", "## Table 4", "## Appendix A.3", "## Closed-loop driving",
                   "entropy flag", "## Latent collapse", "## The paper's claims")

@@ -15,7 +15,7 @@ def checkpoint_or_default(checkpoint: str | None, role: str = "model") -> str:
     """``checkpoint``, else the shipped default (``role`` "model" or "planner"), announced on stdout."""
     if checkpoint:
         return checkpoint
-    from pfp_rl.study import default_checkpoint
+    from pfp_rl.study.run import default_checkpoint
 
     path = default_checkpoint(role)
     print(f"using the shipped {role} checkpoint {path} (pass --checkpoint to use your own)")

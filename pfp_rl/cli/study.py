@@ -51,7 +51,7 @@ def add_parser(subparsers) -> None:
 
 
 def settings_from_args(args: argparse.Namespace):
-    from pfp_rl.study import StudySettings
+    from pfp_rl.study.run import StudySettings
 
     changes = {k: v for k, v in dict(
         preset=args.preset, steps=args.steps, batch_size=args.batch_size, train_episodes=args.episodes,
@@ -67,7 +67,7 @@ def settings_from_args(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.study import run_study, study_variants
+    from pfp_rl.study.run import run_study, study_variants
 
     if args.list:
         for v in study_variants():

@@ -1,9 +1,9 @@
 """The study's tables as rows beside the paper's numbers, and the claims checked on them.
 
-Everything here is a pure function of :func:`pfp_rl.study.load_results`' dict
+Everything here is a pure function of :func:`pfp_rl.study.run.load_results`' dict
 (``{"study": meta, "variants": {name: done.json}, "drive": {policy: results}}``): the tables are
 built as lists of row dicts by :func:`build_tables` and written as JSON by :func:`results_json`;
-:mod:`pfp_rl.study_report` renders them as Markdown. A missing variant gives a row of dashes, never
+:mod:`pfp_rl.study.report` renders them as Markdown. A missing variant gives a row of dashes, never
 an error, so a partial study renders too.
 """
 from __future__ import annotations
@@ -15,8 +15,8 @@ import torch
 
 from pfp_rl.baselines import BASELINE_LABELS
 from pfp_rl.metrics import PERCEPTION_TASKS
-from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
-from pfp_rl.study_variants import (
+from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
+from pfp_rl.study.variants import (
     ABLATION_LABELS,
     COMPARED_MODELS,
     PAPER_ABLATIONS,

@@ -1,6 +1,6 @@
 """What a finished study produces besides its tables: closed-loop driving, pictures, shipped checkpoints.
 
-Called by :func:`pfp_rl.study.run_study` once its variants are trained and evaluated; ``done`` maps
+Called by :func:`pfp_rl.study.run.run_study` once its variants are trained and evaluated; ``done`` maps
 each finished variant's name to its ``done.json`` record.
 """
 from __future__ import annotations
@@ -11,8 +11,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import pfp_rl.study_settings as study
-from pfp_rl.study_settings import DRIVE_SEED_OFFSET, STUDY_SCENARIOS, StudySettings, finite, log, write_json
+import pfp_rl.study.settings as study
+from pfp_rl.study.settings import DRIVE_SEED_OFFSET, STUDY_SCENARIOS, StudySettings, finite, log, write_json
 
 __all__ = ["best_imitation", "best_model", "make_figures", "m_perception_of", "run_driving", "ship_checkpoints"]
 

@@ -10,9 +10,9 @@
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
 4. drives the best imitation policy and the planner closed-loop next to the expert
    (:func:`pfp_rl.evaluation.drive.drive`);
-5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study_tables`,
-   :mod:`pfp_rl.study_report`); driving, pictures and shipped checkpoints are in
-   :mod:`pfp_rl.study_outputs`.
+5. renders ``RESULTS.md`` and ``RESULTS.json`` beside the paper's numbers (:mod:`pfp_rl.study.tables`,
+   :mod:`pfp_rl.study.report`); driving, pictures and shipped checkpoints are in
+   :mod:`pfp_rl.study.outputs`.
 
 Everything lands under one study folder::
 
@@ -50,8 +50,8 @@ import torch
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.machine import machine_info
-import pfp_rl.study_settings as study_settings
-from pfp_rl.study_settings import (
+import pfp_rl.study.settings as study_settings
+from pfp_rl.study.settings import (
     DEFAULT_CHECKPOINTS,
     STUDY_SCENARIOS,
     TEST_SEED_OFFSET,
@@ -60,7 +60,7 @@ from pfp_rl.study_settings import (
     log,
     write_json,
 )
-from pfp_rl.study_variants import Variant, study_variants
+from pfp_rl.study.variants import Variant, study_variants
 
 __all__ = [
     "STUDY_SCENARIOS", "Variant", "StudySettings", "study_variants", "run_study", "load_results",
@@ -296,8 +296,8 @@ def load_results(out: str | Path) -> dict[str, Any]:
 
 
 def _write_report(out: Path, report: Path, *, partial: bool, notes: list[str]) -> None:
-    from pfp_rl.study_report import render_report
-    from pfp_rl.study_tables import results_json
+    from pfp_rl.study.report import render_report
+    from pfp_rl.study.tables import results_json
 
     results = load_results(out)
     results["study"]["notes"] = notes
@@ -316,7 +316,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         report: where to write the Markdown report (and ``.json`` beside it); default ``OUT/RESULTS.md``.
         command: the command line to record in the report.
     """
-    from pfp_rl.study_outputs import m_perception_of, make_figures, run_driving, ship_checkpoints
+    from pfp_rl.study.outputs import m_perception_of, make_figures, run_driving, ship_checkpoints
 
     out = Path(out)
     report = Path(report) if report is not None else out / "RESULTS.md"

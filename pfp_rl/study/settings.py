@@ -1,7 +1,7 @@
 """What every part of the study shares: its scenarios, seeds and shipped files, :class:`StudySettings`
 (the budget), and the log and strict-JSON helpers. It imports no other study module, so
-:mod:`pfp_rl.study` and the modules it calls (:mod:`pfp_rl.study_outputs`, :mod:`pfp_rl.study_report`,
-:mod:`pfp_rl.study_tables`) all read it without an import cycle.
+:mod:`pfp_rl.study.run` and the modules it calls (:mod:`pfp_rl.study.outputs`, :mod:`pfp_rl.study.report`,
+:mod:`pfp_rl.study.tables`) all read it without an import cycle.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from typing import Any
 import torch
 
 from pfp_rl.config import PFPConfig
-from pfp_rl.study_variants import Variant, study_variants
+from pfp_rl.study.variants import Variant, study_variants
 
 STUDY_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout", "highway")
 AMBIGUOUS_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout")
@@ -25,7 +25,7 @@ DRIVE_SEED_OFFSET = 200_000
 DEFAULT_CHECKPOINTS: dict[str, str] = {"model": "cpu.pt", "planner": "cpu_planner.pt"}
 """Files under ``pfp_rl/assets/`` that a full cpu-preset study writes: the best probabilistic model
 (by M_perception) and the action-conditioned model the planner needs."""
-ASSETS = Path(__file__).resolve().parent / "assets"
+ASSETS = Path(__file__).resolve().parents[1] / "assets"  # pfp_rl/assets
 
 @dataclass(frozen=True)
 class StudySettings:

@@ -1,15 +1,15 @@
-"""The study's report as Markdown: every table of :mod:`pfp_rl.study_tables` beside the paper's numbers.
+"""The study's report as Markdown: every table of :mod:`pfp_rl.study.tables` beside the paper's numbers.
 
-:func:`render_report` is a pure function of :func:`pfp_rl.study.load_results`' dict; a partial study
+:func:`render_report` is a pure function of :func:`pfp_rl.study.run.load_results`' dict; a partial study
 renders too, with dashes for the variants not run yet.
 """
 from __future__ import annotations
 
 from typing import Any
 
-from pfp_rl.study_settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
-from pfp_rl.study_tables import build_tables, format_number, format_percent
-from pfp_rl.study_variants import study_variants
+from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
+from pfp_rl.study.tables import build_tables, format_number, format_percent
+from pfp_rl.study.variants import study_variants
 
 __all__ = ["render_report"]
 

@@ -1,6 +1,6 @@
 """The study's variants (the rows of the paper's Tables 1, 2, 4 and A.3) and the paper's numbers.
 
-Used by :mod:`pfp_rl.study` (what to train) and :mod:`pfp_rl.study_tables` (what to print beside ours).
+Used by :mod:`pfp_rl.study.run` (what to train) and :mod:`pfp_rl.study.tables` (what to print beside ours).
 """
 from __future__ import annotations
 
