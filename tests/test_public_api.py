@@ -27,11 +27,10 @@ def test_no_exported_name_is_shadowed_by_a_submodule(package):
     module = importlib.import_module(package)
     submodules = {p.stem for p in Path(module.__file__).parent.iterdir() if p.suffix == ".py" or p.is_dir()}
     for name in module.__all__:
-        importlib.import_module(module._EXPORTS[name])
-        shadowed = name in submodules and module._EXPORTS[name] != f"{package}.{name}"
-        assert not shadowed, f"{package}.{name} names both an export and a submodule"
-        value = getattr(module, name)
-        assert value is importlib.import_module(module._EXPORTS[name]) or name == getattr(value, "__name__", name)
+        is_module = module._EXPORTS[name] == f"{package}.{name}"
+        assert is_module or name not in submodules, f"{package}.{name} names both an export and a submodule"
+        defining = importlib.import_module(module._EXPORTS[name])  # imports the submodule, as a user's code would
+        assert getattr(module, name) is (defining if is_module else getattr(defining, name))
 
 
 def test_unknown_name_lists_the_public_ones():
