@@ -27,7 +27,7 @@ import torch
 from torch import nn
 from torch.utils.flop_counter import FlopCounterMode
 
-from pfp_rl.machine import machine_info
+from pfp_rl.study.machine import machine_info
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 

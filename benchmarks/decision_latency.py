@@ -34,7 +34,7 @@ from benchmarks.common import base_parser, interleaved, parse, print_table, repe
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.envs.highway import make_highway_env  # noqa: E402
-from pfp_rl.model import build_model  # noqa: E402
+from pfp_rl.models import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 
 LARGE_PLANNER = dict(num_candidates=64, top_k=8, optim_steps=3, horizon=10)

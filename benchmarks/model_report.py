@@ -25,15 +25,15 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from pfp_rl import keys  # noqa: E402
-from pfp_rl.baselines import repeat_frame  # noqa: E402
-from pfp_rl.training.checkpoint import load_model  # noqa: E402
 from pfp_rl.data.dataset import MANIFEST  # noqa: E402
-from pfp_rl.envs.bev import CLASSES  # noqa: E402
-from pfp_rl.evaluation.evaluate import evaluate  # noqa: E402
-from pfp_rl.metrics import auroc, iou  # noqa: E402
 from pfp_rl.data.sources import fixed_batches  # noqa: E402
+from pfp_rl.envs.bev import CLASSES  # noqa: E402
+from pfp_rl.evaluation.baselines import repeat_frame  # noqa: E402
+from pfp_rl.evaluation.evaluate import evaluate  # noqa: E402
+from pfp_rl.evaluation.metrics import auroc, iou  # noqa: E402
 from pfp_rl.study.run import default_checkpoint, entropy_records  # noqa: E402
 from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS  # noqa: E402
+from pfp_rl.training.checkpoint import load_model  # noqa: E402
 from pfp_rl.training.loop import sample_diversity  # noqa: E402
 
 ROWS = {"repeat_frame": "Repeat frame", "constant_motion": "Constant motion", "sample": "Ours (sample)"}

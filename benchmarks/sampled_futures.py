@@ -45,8 +45,8 @@ from benchmarks.common import (  # noqa: E402
 )
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
-from pfp_rl.model import build_model  # noqa: E402
-from pfp_rl.synthetic import random_batch  # noqa: E402
+from pfp_rl.data.synthetic import random_batch  # noqa: E402
+from pfp_rl.models import build_model  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:

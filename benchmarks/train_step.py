@@ -41,11 +41,11 @@ from benchmarks.common import (  # noqa: E402
     write_json,
 )
 from pfp_rl import keys  # noqa: E402
-from pfp_rl.training.compile import compile_model  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
-from pfp_rl.losses import PFPLoss  # noqa: E402
-from pfp_rl.model import build_model  # noqa: E402
-from pfp_rl.synthetic import random_batch  # noqa: E402
+from pfp_rl.data.synthetic import random_batch  # noqa: E402
+from pfp_rl.models import build_model  # noqa: E402
+from pfp_rl.objectives import PFPLoss  # noqa: E402
+from pfp_rl.training.compile import compile_model  # noqa: E402
 
 
 def make_step(config: PFPConfig, batch_size: int, *, compiled: bool = False) -> tuple[Callable[[], Any], nn.Module]:

@@ -44,9 +44,9 @@ from benchmarks.common import (  # noqa: E402
 )
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
+from pfp_rl.data.synthetic import random_batch  # noqa: E402
 from pfp_rl.envs.world_model import PFPWorldModelEnv  # noqa: E402
-from pfp_rl.model import build_model  # noqa: E402
-from pfp_rl.synthetic import random_batch  # noqa: E402
+from pfp_rl.models import build_model  # noqa: E402
 
 DREAMER_STATE, DREAMER_BELIEF, DREAMER_MLP = 30, 200, 400
 

@@ -19,7 +19,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer, SliceSampler
 from torchrl.record.loggers import CSVLogger
 
 from pfp_rl import ConditionalImitationLoss, PFPModel, load_model
-from pfp_rl.imitation import with_new_control_head
+from pfp_rl.policies.imitation_training import with_new_control_head
 from pfp_rl.study import default_checkpoint
 
 

@@ -11,14 +11,14 @@ __version__ = "0.1.0"
 
 _EXPORTS: dict[str, str] = {
     # configuration and network
-    "PFPConfig": "pfp_rl.config",
-    "build_model": "pfp_rl.model",
-    "PFPModel": "pfp_rl.model",
+    "PFPConfig": "pfp_rl.config.pfp_config",
+    "build_model": "pfp_rl.models.pfp_model",
+    "PFPModel": "pfp_rl.models.pfp_model",
     "compile_model": "pfp_rl.training.compile",
     # losses and metrics
-    "PFPLoss": "pfp_rl.losses",
-    "ConditionalImitationLoss": "pfp_rl.losses",
-    "metrics": "pfp_rl.metrics",
+    "PFPLoss": "pfp_rl.objectives.pfp_loss",
+    "ConditionalImitationLoss": "pfp_rl.objectives.imitation_loss",
+    "metrics": "pfp_rl.evaluation.metrics",
     # driving world and data
     "make_highway_env": "pfp_rl.envs.highway",
     "collect_expert_data": "pfp_rl.data.dataset",
@@ -26,9 +26,9 @@ _EXPORTS: dict[str, str] = {
     "SequenceSampler": "pfp_rl.data.sampling",
     # imagination, planning and driving
     "PFPWorldModelEnv": "pfp_rl.envs.world_model",
-    "SceneReward": "pfp_rl.envs.world_model",
-    "ImitationPolicy": "pfp_rl.policies",
-    "PlanningPolicy": "pfp_rl.policies",
+    "SceneReward": "pfp_rl.envs.scene_reward",
+    "ImitationPolicy": "pfp_rl.policies.imitation_policy",
+    "PlanningPolicy": "pfp_rl.policies.planning_policy",
     # training, evaluation, pictures
     "train": "pfp_rl.training.loop",
     "load_model": "pfp_rl.training.checkpoint",

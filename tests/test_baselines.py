@@ -6,7 +6,7 @@ import torch
 from tensordict import TensorDict
 
 from pfp_rl import keys
-from pfp_rl.baselines import MOVING_CLASSES, constant_motion, repeat_frame, warp_present, warp_true_flow
+from pfp_rl.evaluation.baselines import MOVING_CLASSES, constant_motion, repeat_frame, warp_present, warp_true_flow
 
 T, N_F, H, W = 2, 4, 24, 20  # present index t = 2: frames 0, 1, 2 past, 3..6 future
 ROAD, VEHICLE, OBSTACLE = 1, 3, 5

@@ -12,8 +12,8 @@ import torch
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
-from pfp_rl.model import build_model
-from pfp_rl.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
 
 ROOT = Path(__file__).resolve().parent.parent
 OURS = ("train_step", "sampled_futures", "world_model_rollout", "decision_latency", "collection_speed")

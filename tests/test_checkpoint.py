@@ -10,6 +10,10 @@ import numpy as np
 import pytest
 import torch
 
+from pfp_rl.checksum import tensors_checksum
+from pfp_rl.config import PFPConfig
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
 from pfp_rl.training.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -18,10 +22,6 @@ from pfp_rl.training.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from pfp_rl.checksum import tensors_checksum
-from pfp_rl.config import PFPConfig
-from pfp_rl.model import build_model
-from pfp_rl.synthetic import random_batch
 
 
 @pytest.fixture

@@ -7,12 +7,12 @@ import pytest
 
 import pfp_rl.study.run
 import pfp_rl.study.settings
-from pfp_rl.training.checkpoint import save_checkpoint
 from pfp_rl.cli import main
 from pfp_rl.cli.defaults import checkpoint_or_default, data_or_fresh
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.dataset import MANIFEST
-from pfp_rl.model import build_model
+from pfp_rl.models import build_model
+from pfp_rl.training.checkpoint import save_checkpoint
 
 
 @pytest.fixture
@@ -55,8 +55,8 @@ def test_visualize_runs_with_no_arguments(shipped, tmp_path, monkeypatch, capsys
 
 def test_every_sub_command_maps_errors_to_exit_codes(capsys, monkeypatch):
     """One mapping for all sub-commands: bad input -> 2 with a message, a diverged run -> 3, bugs propagate."""
-    from pfp_rl.training.checkpoint import CheckpointError
     from pfp_rl.cli.errors import BAD_INPUT, DIVERGED, run_reporting_errors
+    from pfp_rl.training.checkpoint import CheckpointError
     from pfp_rl.training.loop import TrainingDiverged
 
     def raising(error):

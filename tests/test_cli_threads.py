@@ -4,12 +4,12 @@ from __future__ import annotations
 import pytest
 import torch
 
-import pfp_rl.training.checkpoint
 import pfp_rl.data.dataset
-import pfp_rl.demo
 import pfp_rl.evaluation.drive
 import pfp_rl.evaluation.evaluate
+import pfp_rl.study.demo
 import pfp_rl.study.run
+import pfp_rl.training.checkpoint
 import pfp_rl.training.loop
 from pfp_rl.cli import SUBCOMMANDS, main, subcommand_parsers
 
@@ -53,7 +53,7 @@ def test_every_sub_command_that_runs_torch_has_threads():
     (["drive", "--policy", "expert"], pfp_rl.evaluation.drive, "drive"),
     (["collect", "--scenario", "highway", "--episodes", "1"], pfp_rl.data.dataset, "collect_expert_data"),
     (["imitate", "--checkpoint", "c.pt", "--data", "d"], pfp_rl.training.checkpoint, "load_model"),
-    (["demo", "--quick"], pfp_rl.demo, "run_demo"),
+    (["demo", "--quick"], pfp_rl.study.demo, "run_demo"),
 ])
 def test_threads_are_set_before_the_work_starts(argv, module, work, threads_at_work, tmp_path):
     seen = threads_at_work(module, work)

@@ -6,11 +6,11 @@ import copy
 import pytest
 import torch
 
+from pfp_rl.config import PFPConfig
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
 from pfp_rl.training.checkpoint import load_model
 from pfp_rl.training.compile import compile_model
-from pfp_rl.config import PFPConfig
-from pfp_rl.model import build_model
-from pfp_rl.synthetic import random_batch
 from pfp_rl.training.loop import train
 
 CFG = PFPConfig.preset("debug")

@@ -82,8 +82,8 @@ def test_receptive_field_per_temporal_model(model, expected):
 
 
 def test_cpu_preset_is_the_learning_recipe_and_paper_stays_faithful():
+    from pfp_rl.config.presets import EGO_CLASS
     from pfp_rl.envs.bev import EGO
-    from pfp_rl.presets import EGO_CLASS
 
     assert EGO_CLASS == EGO
     cpu, paper = PFPConfig.preset("cpu"), PFPConfig.preset("paper")

@@ -12,15 +12,15 @@ import torch
 from tensordict import TensorDict
 
 from pfp_rl import keys
-from pfp_rl.training.checkpoint import load_model, save_checkpoint
 from pfp_rl.config import PFPConfig
-from pfp_rl.dagger import DaggerSettings, expert_runs, split_takeovers
 from pfp_rl.data.dataset import collect_expert_data, load_expert_data
 from pfp_rl.envs.bev import BEVSpec
 from pfp_rl.envs.expert import ExpertVehicle, RecordedVehicle
 from pfp_rl.envs.scenarios import DrivingSession
-from pfp_rl.imitation import fit_control_head, with_new_control_head
-from pfp_rl.model import build_model
+from pfp_rl.models import build_model
+from pfp_rl.policies.dagger import DaggerSettings, expert_runs, split_takeovers
+from pfp_rl.policies.imitation_training import fit_control_head, with_new_control_head
+from pfp_rl.training.checkpoint import load_model, save_checkpoint
 
 CFG = PFPConfig.preset("debug")
 SIZE = tuple(CFG.data.image_size)

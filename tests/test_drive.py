@@ -9,11 +9,11 @@ import sys
 import pytest
 import torch
 
-from pfp_rl.training.checkpoint import save_checkpoint
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.scenarios import SCENARIOS
 from pfp_rl.evaluation.drive import drive, format_table, imagine_along, summarize, write_results
-from pfp_rl.model import build_model
+from pfp_rl.models import build_model
+from pfp_rl.training.checkpoint import save_checkpoint
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
 
@@ -90,8 +90,8 @@ def test_cli_drive_error_is_a_message(tmp_path):
 
 def test_leaving_the_road_is_counted_in_completion_and_does_not_end_the_episode():
     from pfp_rl import keys
-    from pfp_rl.evaluation.drive import _episode
     from pfp_rl.envs.highway import make_highway_env
+    from pfp_rl.evaluation.drive import _episode
     from pfp_rl.policies import with_init_tracker
 
     env = with_init_tracker(make_highway_env("highway", image_size=(32, 32), seed=0, command="straight"))

@@ -9,9 +9,9 @@ import torch
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
+from pfp_rl.data.synthetic import random_batch
 from pfp_rl.evaluation.evaluate import evaluate, format_markdown, repeat_frame, write_report
-from pfp_rl.model import build_model
-from pfp_rl.synthetic import random_batch
+from pfp_rl.models import build_model
 
 CFG = PFPConfig.preset("debug")
 

@@ -21,12 +21,12 @@ import pytest
 import torch
 
 import pfp_rl.data.dataset as data
-from pfp_rl.training.checkpoint import load_checkpoint, load_model
 from pfp_rl.cli import main
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.dataset import collect_expert_data, load_expert_data, read_manifest
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.training.checkpoint import load_checkpoint, load_model
 from pfp_rl.training.distributed import weights_digest
-from pfp_rl.synthetic import random_batch
 from pfp_rl.training.loop import train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -199,7 +199,7 @@ TRAIN = textwrap.dedent("""
     import pfp_rl.training.checkpoint as checkpoint
     import pfp_rl.training.loop as training
     from pfp_rl.config import PFPConfig
-    from pfp_rl.synthetic import random_batch
+    from pfp_rl.data.synthetic import random_batch
     out, point, nth = sys.argv[1], sys.argv[2], int(sys.argv[3])
     config = PFPConfig.preset("debug").replace(train=dict(steps=8, checkpoint_every=2, eval_every=100,
                                                           pretrain_steps=2))

@@ -11,7 +11,10 @@ from tensordict.nn import TensorDictModule, TensorDictModuleBase
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
-from pfp_rl.loss_terms import (
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
+from pfp_rl.objectives import ConditionalImitationLoss, PFPLoss
+from pfp_rl.objectives.terms import (
     control_loss,
     diagonal_gaussian_kl,
     discounted_sum,
@@ -19,9 +22,6 @@ from pfp_rl.loss_terms import (
     scale_invariant_depth_loss,
     top_k_cross_entropy,
 )
-from pfp_rl.losses import ConditionalImitationLoss, PFPLoss
-from pfp_rl.model import build_model
-from pfp_rl.synthetic import random_batch
 
 CFG = PFPConfig.preset("debug")  # T = 3, N_f = 4, N_c = 3, S = 7
 T, N_F, N_C = CFG.data.past_frames, CFG.data.future_frames, CFG.data.control_horizon

@@ -6,7 +6,7 @@ import math
 import pytest
 import torch
 
-from pfp_rl.metrics import (
+from pfp_rl.evaluation.metrics import (
     DDM_DISTANCES,
     PER_IMAGE_DISTANCES,
     auroc,

@@ -7,8 +7,8 @@ from tensordict.nn import InteractionType, set_interaction_type
 
 from pfp_rl import keys
 from pfp_rl.config import TEMPORAL_MODELS, PFPConfig
-from pfp_rl.model import build_model, parameter_counts
-from pfp_rl.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model, parameter_counts
 
 DEBUG = PFPConfig.preset("debug")
 PREDICTIONS = (keys.PRED_SEGMENTATION, keys.PRED_DEPTH, keys.PRED_FLOW)

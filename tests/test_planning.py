@@ -20,8 +20,9 @@ from torch import nn
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import ROAD, VEHICLE, BEVSpec
-from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward, ego_ring_mask
-from pfp_rl.model import PFPModel, build_parts
+from pfp_rl.envs.scene_reward import SceneReward, ego_ring_mask
+from pfp_rl.envs.world_model import PFPWorldModelEnv
+from pfp_rl.models import PFPModel, build_parts
 from pfp_rl.policies import PlanningPolicy
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})

@@ -12,7 +12,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.highway import make_highway_env
-from pfp_rl.model import build_model
+from pfp_rl.models import build_model
 from pfp_rl.policies import (
     FrameHistory,
     ImitationPolicy,

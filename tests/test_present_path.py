@@ -10,12 +10,12 @@ from torch import nn
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
-from pfp_rl.losses import PFPLoss
-from pfp_rl.model import build_model
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.present_path import PresentAnchoredDecoders, backward_warp
 from pfp_rl.models.rigid_flow import rigid_flow_field
-from pfp_rl.synthetic import random_batch
+from pfp_rl.objectives import PFPLoss
 
 
 def _config(path: str, **decoder) -> PFPConfig:

@@ -8,10 +8,10 @@ import torch
 
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.dataset import collect_expert_data
-from pfp_rl.envs.bev import CLASSES
-from pfp_rl.model import build_model
-from pfp_rl.training.pretrain import pretrain_perception, single_frame_iou
 from pfp_rl.data.sources import MixedSequenceSource, fixed_batches, open_datasets
+from pfp_rl.envs.bev import CLASSES
+from pfp_rl.models import build_model
+from pfp_rl.training.pretrain import pretrain_perception, single_frame_iou
 
 
 @pytest.fixture(scope="module")

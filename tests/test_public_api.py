@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import pytest
@@ -20,16 +21,27 @@ def test_every_public_name_is_the_object_its_module_defines(name):
     assert name == "metrics" or expected.__module__.startswith("pfp_rl.")
 
 
-@pytest.mark.parametrize("package", ["pfp_rl", "pfp_rl.data", "pfp_rl.envs", "pfp_rl.training", "pfp_rl.evaluation",
-                                     "pfp_rl.study"])
+PACKAGES = sorted(".".join(("pfp_rl", *p.parent.relative_to(Path(pfp_rl.__file__).parent).parts))
+                  for p in Path(pfp_rl.__file__).parent.rglob("__init__.py") if "_EXPORTS" in p.read_text())
+
+
+def test_every_subpackage_exports_its_public_names():
+    # issue 16: one folder per job, each with an __init__ that exports its public names lazily
+    folders = {p.parent for p in Path(pfp_rl.__file__).parent.rglob("*.py")} - {Path(pfp_rl.__file__).parent}
+    assert len(PACKAGES) >= 10
+    names = {".".join(("pfp_rl", *f.relative_to(Path(pfp_rl.__file__).parent).parts)) for f in folders}
+    assert names - {"pfp_rl.cli"} <= set(PACKAGES)  # the cli is the pfp-rl command, not an API
+
+
+@pytest.mark.parametrize("package", PACKAGES)
 def test_no_exported_name_is_shadowed_by_a_submodule(package):
     # issue 16: after `import pfp_rl.train`, `pfp_rl.train` was the module, not the function
     module = importlib.import_module(package)
     submodules = {p.stem for p in Path(module.__file__).parent.iterdir() if p.suffix == ".py" or p.is_dir()}
     for name in module.__all__:
-        is_module = module._EXPORTS[name] == f"{package}.{name}"
-        assert is_module or name not in submodules, f"{package}.{name} names both an export and a submodule"
         defining = importlib.import_module(module._EXPORTS[name])  # imports the submodule, as a user's code would
+        is_module = isinstance(getattr(module, name), types.ModuleType)
+        assert is_module or name not in submodules, f"{package}.{name} names both an export and a submodule"
         assert getattr(module, name) is (defining if is_module else getattr(defining, name))
 
 

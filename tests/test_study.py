@@ -9,10 +9,10 @@ from pathlib import Path
 import pytest
 
 from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, TEMPORAL_MODELS, PFPConfig
-from pfp_rl.study.run import StudySettings
-from pfp_rl.study.variants import PAPER_ABLATIONS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE4, study_variants
 from pfp_rl.study.report import render_report
+from pfp_rl.study.run import StudySettings
 from pfp_rl.study.tables import build_tables
+from pfp_rl.study.variants import PAPER_ABLATIONS, PAPER_TABLE1, PAPER_TABLE2, PAPER_TABLE4, study_variants
 
 TABLE_HEADINGS = ("## Table 1", "## Table 2", "## Table 4", "## Appendix A.3", "## Closed-loop driving",
                   "entropy flag", "## Latent collapse", "## The paper's claims")
@@ -60,9 +60,9 @@ def _results(report: dict) -> dict:
 
 
 def test_constant_motion_stands_beside_repeat_frame_and_older_studies_render_dashes():
+    from pfp_rl.data.synthetic import random_batch
     from pfp_rl.evaluation.evaluate import evaluate
-    from pfp_rl.model import build_model
-    from pfp_rl.synthetic import random_batch
+    from pfp_rl.models import build_model
 
     cfg = PFPConfig.preset("debug")
     report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)

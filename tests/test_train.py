@@ -11,12 +11,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
 from pfp_rl.config import PFPConfig
-from pfp_rl.training.distributed import weights_digest
-from pfp_rl.model import build_model
 from pfp_rl.data.sources import check_dataset
-from pfp_rl.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch
+from pfp_rl.models import build_model
+from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
+from pfp_rl.training.distributed import weights_digest
 from pfp_rl.training.loop import TrainingDiverged, sample_diversity, train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -218,7 +218,7 @@ def test_missing_data_is_a_clear_error(tmp_path):
 _WORKER = """
 import sys, torch
 from pfp_rl.config import PFPConfig
-from pfp_rl.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch
 from pfp_rl.training.loop import train
 cfg = PFPConfig.preset("debug").replace(train={"steps": 3, "checkpoint_every": 2, "eval_every": 3})
 def sample():

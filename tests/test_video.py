@@ -8,12 +8,12 @@ import pytest
 import torch
 from PIL import Image
 
+from pfp_rl.config import PFPConfig
 from pfp_rl.evaluation import drive as drive_module
 from pfp_rl.evaluation import video
-from pfp_rl.config import PFPConfig
 from pfp_rl.evaluation.drive import drive
-from pfp_rl.model import build_model
 from pfp_rl.evaluation.palette import INVALID_COLOUR, PALETTE
+from pfp_rl.models import build_model
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
 

@@ -9,17 +9,31 @@ import torch
 from tensordict import TensorDict
 
 from pfp_rl import keys
-from pfp_rl.baselines import constant_motion, repeat_frame
 from pfp_rl.config import PFPConfig
+from pfp_rl.data.synthetic import random_batch
 from pfp_rl.envs.bev import CLASSES
-from pfp_rl.metrics import epe_per_image, iou, silog_per_image
-from pfp_rl.model import build_model
-from pfp_rl.evaluation.palette import (CLASS_COLOURS, INVALID_COLOUR, INVALID_LABEL, PALETTE, class_palette, colour_classes,
-                            legend_entries, legend_handles)
-from pfp_rl.synthetic import random_batch
-from pfp_rl.evaluation.pictures import (colour_depth, colour_flow, depth_colour_bar, flow_wheel, sequence_panels,
-                              visualize)
 from pfp_rl.evaluation import pictures as visualize_module
+from pfp_rl.evaluation.baselines import constant_motion, repeat_frame
+from pfp_rl.evaluation.metrics import epe_per_image, iou, silog_per_image
+from pfp_rl.evaluation.palette import (
+    CLASS_COLOURS,
+    INVALID_COLOUR,
+    INVALID_LABEL,
+    PALETTE,
+    class_palette,
+    colour_classes,
+    legend_entries,
+    legend_handles,
+)
+from pfp_rl.evaluation.pictures import (
+    colour_depth,
+    colour_flow,
+    depth_colour_bar,
+    flow_wheel,
+    sequence_panels,
+    visualize,
+)
+from pfp_rl.models import ModelIO, build_model
 
 matplotlib.use("Agg")
 CFG = PFPConfig.preset("debug")
@@ -31,6 +45,7 @@ class _ScriptedModel(torch.nn.Module):
     def __init__(self, config: PFPConfig, prediction: dict[str, torch.Tensor]) -> None:
         super().__init__()
         self.config, self.prediction = config, prediction
+        self.io = ModelIO.of(config)
         self.weight = torch.nn.Parameter(torch.zeros(()))  # sequence_panels reads the device from it
 
     def with_latent_source(self, source: str) -> "_ScriptedModel":

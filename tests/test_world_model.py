@@ -15,8 +15,9 @@ from torchrl.objectives.value import TDLambdaEstimator
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import EGO, OFF_ROAD, ROAD, VEHICLE, BEVSpec
-from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward, ego_ring_mask
-from pfp_rl.model import build_model
+from pfp_rl.envs.scene_reward import SceneReward, ego_ring_mask
+from pfp_rl.envs.world_model import PFPWorldModelEnv
+from pfp_rl.models import build_model
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
 T, (H, W) = CFG.data.past_frames, CFG.data.image_size

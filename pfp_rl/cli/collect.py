@@ -2,7 +2,7 @@
 
 Examples:
     pfp-rl collect --scenario intersection --episodes 20 --out data/intersection
-    # DAgger: the imitation policy of CKPT drives, the expert takes over now and then (pfp_rl.dagger)
+    # DAgger: the imitation policy of CKPT drives, the expert takes over now and then (pfp_rl.policies.dagger)
     pfp-rl collect --scenario intersection --episodes 20 --seed 60000 --dagger CKPT --out data/dagger_intersection
 """
 from __future__ import annotations
@@ -52,8 +52,8 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.dagger import DaggerSettings
     from pfp_rl.data.dataset import collect_expert_data
+    from pfp_rl.policies.dagger import DaggerSettings
 
     apply_threads(args.threads)
     get_scenario(args.scenario)

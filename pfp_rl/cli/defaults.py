@@ -27,15 +27,14 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
     """``data``, else ``episodes`` expert episodes of ``scenario`` collected into ``out/data/<scenario>``."""
     if data:
         return list(data)
+    from pfp_rl.config.pfp_config import PFPConfig
+    from pfp_rl.data.dataset import MANIFEST, collect_until, read_manifest
     from pfp_rl.training.checkpoint import load_checkpoint
-    from pfp_rl.config import PFPConfig
-    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, read_manifest
 
     config = PFPConfig.from_dict(load_checkpoint(checkpoint)["config"])
     path = out / "data" / scenario
-    if (path / MANIFEST).exists() and read_manifest(path)["episodes"] >= episodes:
-        return [str(path)]
-    print(f"no --data given: collecting {episodes} held-out {scenario} episodes into {path}")
-    collect_expert_data(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size),
-                        frame_rate=config.data.frame_rate)
+    if not (path / MANIFEST).exists() or read_manifest(path)["episodes"] < episodes:
+        print(f"no --data given: collecting {episodes} held-out {scenario} episodes into {path}")
+        collect_until(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size),
+                      frame_rate=config.data.frame_rate)
     return [str(path)]

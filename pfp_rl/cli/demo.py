@@ -8,8 +8,14 @@ from __future__ import annotations
 
 import argparse
 
-from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, positive_float, positive_int,
-                                  writable_folder)
+from pfp_rl.cli.arguments import (
+    add_threads_argument,
+    apply_threads,
+    checked_device,
+    positive_float,
+    positive_int,
+    writable_folder,
+)
 
 
 def add_parser(subparsers) -> None:
@@ -27,7 +33,7 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.demo import run_demo
+    from pfp_rl.study.demo import run_demo
 
     apply_threads(args.threads)
     checked_device(args.device)

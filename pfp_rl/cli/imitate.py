@@ -1,6 +1,6 @@
 """``pfp-rl imitate``: fine-tune a checkpoint's control head on expert (and DAgger) data, the world model frozen.
 
-Only the control head changes (:mod:`pfp_rl.imitation`), so the world model's predictions stay exactly
+Only the control head changes (:mod:`pfp_rl.policies.imitation_training`), so the world model's predictions stay exactly
 those of CKPT. One DAgger round is a ``collect --dagger`` and an ``imitate`` on everything so far:
 
 Examples:
@@ -37,10 +37,10 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pfp_rl.training.checkpoint import load_model, save_checkpoint
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.cli.train import parse_overrides
-    from pfp_rl.imitation import fit_control_head, with_new_control_head
+    from pfp_rl.policies.imitation_training import fit_control_head, with_new_control_head
+    from pfp_rl.training.checkpoint import load_model, save_checkpoint
 
     apply_threads(args.threads)
     out = writable_folder(args.out, "--out")

@@ -7,8 +7,9 @@ from __future__ import annotations
 
 import argparse
 
-from pfp_rl.config import PRESETS, PFPConfig
-from pfp_rl.model import build_model, parameter_counts
+from pfp_rl.config.parts import PRESETS
+from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.models.pfp_model import build_model, parameter_counts
 
 # Appendix A: "Dynamics and present/future distributions 0.8M, future prediction 3.5M, control 0.7M".
 PAPER_COUNTS: dict[str, tuple[tuple[str, ...], float | None]] = {

@@ -12,7 +12,7 @@ import shlex
 import sys
 
 from pfp_rl.cli.arguments import add_threads_argument, non_negative_int, positive_float, positive_int
-from pfp_rl.config import PRESETS
+from pfp_rl.config.parts import PRESETS
 
 
 def add_parser(subparsers) -> None:

@@ -13,10 +13,18 @@ import os
 import sys
 import typing
 
-from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, non_negative_int,
-                                  positive_float, positive_int, writable_folder)
+from pfp_rl.cli.arguments import (
+    add_threads_argument,
+    apply_threads,
+    checked_device,
+    non_negative_int,
+    positive_float,
+    positive_int,
+    writable_folder,
+)
 from pfp_rl.cli.errors import run_reporting_errors
-from pfp_rl.config import PRESETS, PFPConfig
+from pfp_rl.config.parts import PRESETS
+from pfp_rl.config.pfp_config import PFPConfig
 
 
 def parse_value(text: str, annotation, *, where: str):

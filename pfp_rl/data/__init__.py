@@ -1,7 +1,8 @@
 """Expert driving data: collection into torchrl replay buffers on disk and reloading them
 (:mod:`~pfp_rl.data.dataset`, on :mod:`~pfp_rl.data.reserved_storage`), sequence windows drawn from them
-(:mod:`~pfp_rl.data.sampling`) and the training sources that mix several datasets
-(:mod:`~pfp_rl.data.sources`).
+(:mod:`~pfp_rl.data.sampling`), the training sources that mix several datasets
+(:mod:`~pfp_rl.data.sources`), and random batches shaped like them for tests and benchmarks
+(:mod:`~pfp_rl.data.synthetic`).
 
 The names below are imported on first use, so ``import pfp_rl.data`` stays light.
 
@@ -22,6 +23,7 @@ _EXPORTS: dict[str, str] = {
     "SequenceWindowSampler": "pfp_rl.data.sampling",
     "balancing_weights": "pfp_rl.data.sampling",
     "ReservedMemmapStorage": "pfp_rl.data.reserved_storage",
+    "random_batch": "pfp_rl.data.synthetic",
 }
 
 __all__ = sorted(_EXPORTS)

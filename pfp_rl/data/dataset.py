@@ -36,12 +36,12 @@ from tqdm.auto import tqdm
 
 from pfp_rl import keys
 from pfp_rl.checksum import tensors_checksum
-from pfp_rl.dagger import DaggerSettings, frames_bound
+from pfp_rl.data.reserved_storage import ReservedMemmapStorage, reserve_files
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.envs.expert import COMMANDS
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario, make_gym_env, time_limit_frames
-from pfp_rl.data.reserved_storage import ReservedMemmapStorage, reserve_files
+from pfp_rl.policies.dagger import DaggerSettings, frames_bound
 
 MANIFEST = "manifest.json"
 STORAGE = "storage"
@@ -79,7 +79,7 @@ def _collect_worker(job: tuple) -> list[TensorDict]:
     scenario, seed, kwargs, dagger = job
     if dagger is None:
         return [collect_episode(scenario, seed, **kwargs)]
-    from pfp_rl.dagger import collect_dagger_episode  # the policy's model, only where it drives
+    from pfp_rl.policies.dagger import collect_dagger_episode  # the policy's model, only where it drives
 
     return collect_dagger_episode(scenario, seed, settings=dagger, **kwargs)
 
@@ -280,7 +280,7 @@ def collect_expert_data(
     largest seed already collected when appending). ``workers`` processes run episodes in
     parallel; episodes are written in seed order, so the data do not depend on ``workers``.
     With ``dagger`` an imitation policy drives and the expert takes over now and then; each take-over
-    is one stored episode (:mod:`pfp_rl.dagger`), and the manifest records the settings.
+    is one stored episode (:mod:`pfp_rl.policies.dagger`), and the manifest records the settings.
     Returns the buffer and the manifest, as :func:`load_expert_data` does.
     """
     get_scenario(scenario)
@@ -301,6 +301,20 @@ def collect_expert_data(
         _collect_into(path, _existing_manifest(path, settings), settings, scenario, episodes, seed=seed,
                       per_episode=per_episode, duration=duration, workers=workers, progress=progress, dagger=dagger)
     return load_expert_data(path)
+
+
+def collect_until(path: str | os.PathLike, scenario: str, episodes: int, *, seed: int | None = None,
+                  **collect_kwargs) -> dict:
+    """The dataset at ``path`` with at least ``episodes`` episodes: collects only the missing ones
+    (continuing after the largest seed already there, or from ``seed`` for a new dataset), so a run killed
+    halfway resumes where it stopped. ``collect_kwargs`` go to :func:`collect_expert_data`. Returns the
+    manifest.
+    """
+    path = Path(path)
+    have = read_manifest(path)["episodes"] if (path / MANIFEST).exists() else 0
+    if have >= episodes:
+        return read_manifest(path)
+    return collect_expert_data(path, scenario, episodes - have, seed=None if have else seed, **collect_kwargs)[1]
 
 
 def _existing_manifest(path: Path, settings: dict) -> dict | None:
@@ -388,5 +402,5 @@ def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDi
 
 __all__ = [
     "DatasetLock", "episode_checksum", "read_manifest", "collect_episode",
-    "collect_expert_data", "load_expert_data",
+    "collect_expert_data", "collect_until", "load_expert_data",
 ]

@@ -20,7 +20,7 @@ from typing import Sequence
 import torch
 from tensordict import TensorDictBase
 
-from pfp_rl.config import PFPConfig
+from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.sampling import SequenceWindowSampler
 
 __all__ = ["Dataset", "open_datasets", "check_dataset", "MixedSequenceSource", "fixed_batches"]

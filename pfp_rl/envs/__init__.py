@@ -27,7 +27,7 @@ _EXPORTS: dict[str, str] = {
     "COMMANDS": "pfp_rl.envs.expert",
     # the imagined env and its reward
     "PFPWorldModelEnv": "pfp_rl.envs.world_model",
-    "SceneReward": "pfp_rl.envs.world_model",
+    "SceneReward": "pfp_rl.envs.scene_reward",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -15,7 +15,13 @@ import numpy as np
 
 from pfp_rl.envs.bev import BEVFrame, BEVRasteriser, BEVSpec, flow_to_next
 from pfp_rl.envs.expert import (
-    COMMANDS, LEFT, RIGHT, STRAIGHT, command_index, install_ego, normalised_action,
+    COMMANDS,
+    LEFT,
+    RIGHT,
+    STRAIGHT,
+    command_index,
+    install_ego,
+    normalised_action,
 )
 
 
@@ -210,7 +216,7 @@ class DrivingSession:
 
         The new driver takes the ego's place at its position, heading and speed, with its command;
         the expert keeps the episode's cruise speed and drives the command's route from where the ego
-        is (DAgger's expert take-overs, :mod:`pfp_rl.dagger`). The rasteriser and the frame stats go on.
+        is (DAgger's expert take-overs, :mod:`pfp_rl.policies.dagger`). The rasteriser and the frame stats go on.
         """
         if bool(expert) == self.expert:
             return

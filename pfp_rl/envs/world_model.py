@@ -16,12 +16,12 @@ any leading batch dims, as torchrl's planners need (they add a candidate dim and
   [*, K, H, W] / [*, 1, H, W] / [*, 2, H, W] (logits, metres, pixels). At reset nothing has been
   imagined yet: the predictions are zeros. With ``observe_predictions=False`` (what planners use)
   the predictions only feed the reward and are left out of the observation.
-* **reward and done** come from the predicted scene, see :class:`SceneReward`.
+* **reward and done** come from the predicted scene, see :class:`~pfp_rl.envs.scene_reward.SceneReward`.
 
 Examples:
     >>> import torch
     >>> from pfp_rl.config import PFPConfig
-    >>> from pfp_rl.model import build_model
+    >>> from pfp_rl.models import build_model
     >>> cfg = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
     >>> env = PFPWorldModelEnv(build_model(cfg).eval())
     >>> context = {"pixels": torch.zeros(8, 3, 3, 32, 32, dtype=torch.uint8)}  # K = 8 futures
@@ -36,154 +36,14 @@ from collections.abc import Mapping, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
-from torch import nn
 from torchrl.data import Binary, Bounded, Composite, Unbounded
 from torchrl.envs import ModelBasedEnvBase
 
 from pfp_rl import keys
-from pfp_rl.envs.bev import CLASSES, EGO, OBSTACLE, OFF_ROAD, VEHICLE, BEVSpec
-from pfp_rl.model import LatentSampler, PFPModel
-from pfp_rl.models.decoders import FutureDecoders
-from pfp_rl.models.present_path import PresentAnchoredDecoders
-
-PREDICTIONS: tuple[str, ...] = FutureDecoders.HEADS
-# What SceneReward measured at each step, kept in the observation (drive metrics, pictures).
-# highway-env's Vehicle.LENGTH / WIDTH, metres.
-EGO_LENGTH, EGO_WIDTH = 5.0, 2.0
-
-
-def ego_ring_mask(spec: BEVSpec, *, length: float = EGO_LENGTH, width: float = EGO_WIDTH,
-                  margin: tuple[float, float] = (1.5, 0.5)) -> torch.Tensor:
-    """Pixels of a ring around the ego's rectangle in the ego-centred view. Shape: [H, W] bool.
-
-    The rasteriser paints the ego on top of everything, so the ego's own pixels are always "ego":
-    a vehicle touching it shows up in the ring just outside (``margin`` = (longitudinal, lateral)
-    metres). That ring is where :class:`SceneReward` measures collision risk and off-road mass.
-    """
-    forward, right = (torch.as_tensor(x, dtype=torch.float32) for x in spec.ego_grid())
-    inside = (forward.abs() <= length / 2) & (right.abs() <= width / 2)
-    zone = (forward.abs() <= length / 2 + margin[0]) & (right.abs() <= width / 2 + margin[1])
-    ring = (zone & ~inside).reshape(spec.image_size)
-    if not ring.any():
-        raise ValueError(
-            f"The ego ring is empty at {spec.metres_per_pixel} m/px and margin {margin}; use a larger "
-            "margin or a finer view (smaller metres_per_pixel)."
-        )
-    return ring
-
-
-class SceneReward(nn.Module):
-    """Reward and termination from one predicted frame.
-
-    With p the per-pixel class probabilities (softmax of the segmentation logits) and R the ring
-    around the ego (:func:`ego_ring_mask`):
-
-    * ``collision_risk`` = mean over R of p(vehicle) + p(obstacle), in [0, 1];
-    * ``off_road`` = mean over R of p(off_road), in [0, 1];
-    * ``progress`` = metres the ego advances in one frame, read off the predicted flow: static world
-      points (road, markings, off-road) move down the ego view (+row) by the ego's displacement, so
-      progress = metres_per_pixel * sum_px p_static * flow_row / sum_px p_static (0 without flow);
-    * ``reward = progress_weight * progress - collision_weight * collision_risk
-      - off_road_weight * off_road - crash_penalty * terminated``;
-    * ``terminated`` (a predicted collision) when collision_risk > collision_threshold.
-
-    The crash penalty is there because planners ignore the rewards after an imagined episode ends
-    (torchrl's ``_mask_post_done_reward``): without it, crashing at once would cost one step of
-    collision risk and look cheaper than driving on near another car. Its default, 10 steps at full
-    collision risk, outweighs any N_f-step near miss.
-
-    Args:
-        ring: [H, W] bool pixels where risk is measured (:func:`ego_ring_mask`).
-        metres_per_pixel: view scale, turning flow (pixels) into metres.
-
-    Shapes:
-        segmentation logits [*, K, H, W], flow [*, 2, H, W] or None -> reward, terminated (bool),
-        collision_risk, off_road, progress: each [*, 1]
-    """
-
-    def __init__(self, ring: torch.Tensor, *, metres_per_pixel: float = 1.0, progress_weight: float = 0.1,
-                 collision_weight: float = 10.0, off_road_weight: float = 2.0,
-                 collision_threshold: float = 0.5, crash_penalty: float = 100.0) -> None:
-        super().__init__()
-        if ring.dtype != torch.bool or ring.ndim != 2 or not ring.any():
-            raise ValueError(f"ring must be a non-empty [H, W] bool mask, got {ring.dtype} of shape {tuple(ring.shape)}.")
-        self.register_buffer("ring_index", ring.flatten().nonzero().squeeze(-1), persistent=False)
-        self.image_size = tuple(ring.shape)
-        self.metres_per_pixel = metres_per_pixel
-        self.progress_weight, self.collision_weight = progress_weight, collision_weight
-        self.off_road_weight, self.collision_threshold = off_road_weight, collision_threshold
-        self.crash_penalty = crash_penalty
-
-    @classmethod
-    def from_bev_spec(cls, spec: BEVSpec, **kwargs) -> SceneReward:
-        """The reward of a view rendered with ``spec`` (its ego pixel and scale)."""
-        margin = kwargs.pop("margin", (1.5, 0.5))
-        return cls(ego_ring_mask(spec, margin=margin), metres_per_pixel=spec.metres_per_pixel, **kwargs)
-
-    def forward(self, segmentation: torch.Tensor, flow: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
-        if tuple(segmentation.shape[-2:]) != self.image_size or segmentation.shape[-3] != len(CLASSES):
-            raise ValueError(
-                f"SceneReward expects segmentation logits [*, {len(CLASSES)}, {self.image_size[0]}, "
-                f"{self.image_size[1]}], got {tuple(segmentation.shape)}; build it for the model's image size."
-            )
-        ring = segmentation.flatten(-2).index_select(-1, self.ring_index).softmax(dim=-2)  # [*, K, n]
-        collision = (ring[..., VEHICLE, :] + ring[..., OBSTACLE, :]).mean(-1, keepdim=True)
-        off_road = ring[..., OFF_ROAD, :].mean(-1, keepdim=True)
-        if flow is None:
-            progress = torch.zeros_like(collision)
-        else:
-            probs = segmentation.softmax(dim=-3)
-            static = 1.0 - probs[..., VEHICLE, :, :] - probs[..., EGO, :, :] - probs[..., OBSTACLE, :, :]
-            moved = (static * flow[..., 1, :, :]).sum((-1, -2)) / static.sum((-1, -2)).clamp_min(1e-6)
-            progress = self.metres_per_pixel * moved.unsqueeze(-1)
-        crashed = collision > self.collision_threshold
-        reward = (self.progress_weight * progress - self.collision_weight * collision
-                  - self.off_road_weight * off_road - self.crash_penalty * crashed.to(collision.dtype))
-        return reward, crashed, collision, off_road, progress
-
-
-class AnchoredImaginationStep(nn.Module):
-    """One imagined step of a model with a present path: the future feature, then the present frame's
-    prediction moved by the composed displacement and corrected (:meth:`PresentAnchoredDecoders.step`).
-
-    Shapes:
-        hidden [*, D, C_d, h, w], latent [*, L], the anchor entries ([*, K + 1 | 1 | 2, H, W]),
-        displacement [*, 2, H, W], action [*, A] (ignored unless action-conditioned) -> hidden, the
-        displacement and the decoded ``outputs``, each [*, C, H, W]
-    """
-
-    def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, *,
-                 outputs: Sequence[str] = PREDICTIONS) -> None:
-        super().__init__()
-        self.predictor, self.decoders = predictor, decoders
-        self.outputs = tuple(outputs)
-
-    def forward(self, hidden, latent, present, keep, observed_flow, displacement, action=None):
-        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
-        anchor = {"present": present, "keep": keep, "observed_flow": observed_flow}
-        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement)
-        decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
-        return (hidden, displacement, *(decoded[o] for o in self.outputs))
-
-
-class ImaginationStep(nn.Module):
-    """One imagined step with the model's own future predictor and decoders.
-
-    Shapes:
-        hidden [*, D, C_d, h, w], latent [*, L], action [*, A] (ignored unless action-conditioned)
-        -> hidden [*, D, C_d, h, w] and the decoded ``outputs`` of :data:`PREDICTIONS`, each
-        [*, C, H, W]
-    """
-
-    def __init__(self, predictor: nn.Module, decoders: nn.Module, *, outputs: Sequence[str] = PREDICTIONS) -> None:
-        super().__init__()
-        self.predictor, self.decoders = predictor, decoders
-        self.outputs = tuple(outputs)
-
-    def forward(self, hidden: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None):
-        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
-        return (hidden, *self.decoders.decode(g, self.outputs))
-
+from pfp_rl.envs.bev import BEVSpec
+from pfp_rl.envs.imagination import PREDICTIONS, AnchoredImaginationStep, ImaginationStep
+from pfp_rl.envs.scene_reward import SceneReward
+from pfp_rl.models.pfp_model import PFPModel
 
 ANCHOR_KEYS = (keys.ANCHOR_PRESENT, keys.ANCHOR_KEEP, keys.ANCHOR_OBSERVED_FLOW, keys.ANCHOR_DISPLACEMENT)
 
@@ -201,7 +61,7 @@ def _as_context(context: TensorDictBase | Mapping | None) -> TensorDictBase | No
 
 
 class PFPWorldModelEnv(ModelBasedEnvBase):
-    """Imagined futures of a :class:`~pfp_rl.model.PFPModel` as a torchrl env (see the module docstring).
+    """Imagined futures of a :class:`~pfp_rl.models.PFPModel` as a torchrl env (see the module docstring).
 
     Args:
         model: the trained model (call ``.eval()``: BatchNorm in train mode would couple the rollouts
@@ -223,27 +83,26 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                  reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
                  observe_predictions: bool = True, device: torch.device | str | None = None) -> None:
         if not isinstance(model, PFPModel):
-            raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.model.build_model, got {type(model).__name__}.")
+            raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.models.build_model, got {type(model).__name__}.")
         unknown = [o for o in outputs if o not in PREDICTIONS]
         if unknown or not outputs:
             raise ValueError(f"outputs must be a non-empty subset of {PREDICTIONS}, got {tuple(outputs)}.")
         if "segmentation" not in outputs:
             raise ValueError(f"outputs must include 'segmentation' (the reward reads it), got {tuple(outputs)}.")
-        cfg = model.config
+        io = model.io
         outputs = tuple(o for o in PREDICTIONS if o in outputs)
         if device is None:
             device = next(model.parameters()).device
-        parts = model.parts
-        reward = reward if reward is not None else SceneReward.from_bev_spec(BEVSpec(tuple(cfg.data.image_size)))
+        reward = reward if reward is not None else SceneReward.from_bev_spec(BEVSpec(tuple(io.data.image_size)))
         pred_keys = [(keys.PREDICTION, o) for o in outputs]
-        action_in = [keys.ACTION] if cfg.future.action_conditioning else []
+        action_in = [keys.ACTION] if io.action_conditioned else []
         present_path = model.present_path
         if present_path is None:
-            step = TensorDictModule(ImaginationStep(parts["predictor"], parts["decoders"], outputs=outputs),
+            step = TensorDictModule(ImaginationStep(model.future_predictor, model.decoders, outputs=outputs),
                                     in_keys=[keys.HIDDEN, keys.LATENT, *action_in], out_keys=[keys.HIDDEN, *pred_keys])
         else:  # the anchor rides along in the observation, the displacement grows step by step
             step = TensorDictModule(
-                AnchoredImaginationStep(parts["predictor"], present_path, outputs=outputs),
+                AnchoredImaginationStep(model.future_predictor, present_path, outputs=outputs),
                 in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, *action_in],
                 out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, *pred_keys])
         world_model = TensorDictSequential(
@@ -253,47 +112,32 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             _DoneFromTerminated(),
         )
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
-        self.config, self.outputs, self.observe_predictions = cfg, outputs, bool(observe_predictions)
+        self.io, self.outputs, self.observe_predictions = io, outputs, bool(observe_predictions)
         self.reward_module = reward
         self._anchoring = (present_path,)  # a stage of the world model already: not registered twice
-        self._encoder = self._build_encoder(model)
-        self._predictor = parts["predictor"]
+        self._encoder = model.latent_encoder()
+        self._predictor = model.future_predictor
         self.set_context(context)
         self._make_specs()
 
-    @staticmethod
-    def _build_encoder(model: PFPModel) -> TensorDictSequential:
-        parts, cfg = model.parts, model.config
-        stages: list[TensorDictModuleBase] = [
-            TensorDictModule(parts["perception"], in_keys=[keys.PIXELS], out_keys=[keys.FEATURES]),
-            TensorDictModule(parts["dynamics"], in_keys=[keys.FEATURES], out_keys=[keys.DYNAMICS]),
-        ]
-        source = "present" if cfg.distribution.probabilistic else "none"
-        if source == "present":
-            stages.append(TensorDictModule(parts["present"], in_keys=[keys.DYNAMICS],
-                                           out_keys=[keys.PRESENT_LOC, keys.PRESENT_SCALE]))
-        stages.append(LatentSampler(source, latent_dim=cfg.distribution.latent_dim))
-        return TensorDictSequential(*stages)
-
     def _make_specs(self) -> None:
-        cfg = self.config
-        h, w = cfg.data.image_size
-        fh, fw = cfg.feature_size
-        channels = {"segmentation": cfg.data.num_classes, "depth": 1, "flow": 2}
+        io = self.io
+        h, w = io.data.image_size
+        k = io.data.num_classes
+        channels = {"segmentation": k, "depth": 1, "flow": 2}
         observation = {
-            keys.HIDDEN: Unbounded((cfg.future.layers, cfg.dynamics.out_channels, fh, fw)),
-            keys.LATENT: Unbounded((cfg.distribution.latent_dim,)),
+            keys.HIDDEN: Unbounded(io.hidden_shape),
+            keys.LATENT: Unbounded((io.latent_dim,)),
             keys.IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (keys.COLLISION_RISK, keys.OFF_ROAD_MASS, keys.PROGRESS)}),
         }
         if self._anchoring[0] is not None:
-            k = cfg.data.num_classes
             observation[keys.ANCHOR] = Composite({
                 "present": Unbounded((k + 1, h, w)), "keep": Unbounded((1, h, w)),
                 "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w))})
         if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
             observation[keys.PREDICTION] = Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs})
         self.observation_spec = Composite(observation, device=self.device)
-        self.action_spec = Bounded(-1.0, 1.0, (cfg.future.action_dim,), device=self.device)
+        self.action_spec = Bounded(-1.0, 1.0, (io.action_dim,), device=self.device)
         self.reward_spec = Unbounded((1,), device=self.device)
         self.done_spec = Composite(
             {keys.DONE: Binary(1, (1,), dtype=torch.bool), keys.TERMINATED: Binary(1, (1,), dtype=torch.bool)},
@@ -302,7 +146,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
 
     @property
     def action_conditioned(self) -> bool:
-        return bool(self.config.future.action_conditioning)
+        return self.io.action_conditioned
 
     def set_context(self, context: TensorDictBase | Mapping | None) -> None:
         """The context used by :meth:`reset` calls that pass none (checked now)."""
@@ -312,7 +156,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         self._context = context
 
     def _check_context(self, context: TensorDictBase) -> torch.Tensor:
-        data = self.config.data
+        data = self.io.data
         h, w = data.image_size
         t = data.past_frames
         if keys.PIXELS not in context.keys():
@@ -342,13 +186,13 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                 "batch_size=[*])) or a default one via PFPWorldModelEnv(model, context=...) / set_context()."
             )
         context = _as_context(context)
-        pixels = self._check_context(context)[..., -self.config.data.past_frames:, :, :, :]
+        pixels = self._check_context(context)[..., -self.io.data.past_frames:, :, :, :]
         lead = pixels.shape[:-4]
         td = TensorDict({keys.PIXELS: pixels.to(self.device)}, batch_size=lead, device=self.device)
         if keys.LATENT in context.keys():
             td.set(keys.LATENT, context.get(keys.LATENT).to(self.device))
         td = self._encoder(td)
-        z_t = td.get(keys.DYNAMICS)[..., self.config.data.present_index, :, :, :]
+        z_t = td.get(keys.DYNAMICS)[..., self.io.data.present_index, :, :, :]
         out = TensorDict(
             {keys.HIDDEN: self._predictor.initial_state(z_t), keys.LATENT: td.get(keys.LATENT)},
             batch_size=lead, device=self.device,
@@ -370,7 +214,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
     def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The action [*batch, A], clipped to [-1, 1] as highway-env's ContinuousAction clips it; NaN, inf
         or a shape that does not match the batch are refused."""
-        a = self.config.future.action_dim
+        a = self.io.action_dim
         if keys.ACTION not in tensordict.keys():
             raise ValueError(f"PFPWorldModelEnv.step needs 'action' [*batch, {a}] (acceleration, steering in [-1, 1]).")
         action = tensordict.get(keys.ACTION)
@@ -411,5 +255,4 @@ class _DoneFromTerminated(TensorDictModuleBase):
         return tensordict.set(keys.DONE, tensordict.get(keys.TERMINATED).clone())
 
 
-__all__ = ["PREDICTIONS", "AnchoredImaginationStep", "ImaginationStep",
-           "PFPWorldModelEnv", "SceneReward", "ego_ring_mask"]
+__all__ = ["PFPWorldModelEnv"]

@@ -34,13 +34,16 @@ from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction
 from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys
-from pfp_rl.evaluation import video
-from pfp_rl.training.checkpoint import load_model
 from pfp_rl.envs.highway import make_highway_env
-from pfp_rl.envs.world_model import PFPWorldModelEnv, SceneReward
-from pfp_rl.model import PFPModel
-from pfp_rl.policies import ImitationPolicy, PlanningPolicy, with_init_tracker
+from pfp_rl.envs.scene_reward import SceneReward
+from pfp_rl.envs.world_model import PFPWorldModelEnv
+from pfp_rl.evaluation import video
 from pfp_rl.evaluation.palette import PALETTE, colour_classes
+from pfp_rl.models.pfp_model import PFPModel
+from pfp_rl.policies.history import with_init_tracker
+from pfp_rl.policies.imitation_policy import ImitationPolicy
+from pfp_rl.policies.planning_policy import PlanningPolicy
+from pfp_rl.training.checkpoint import load_model
 
 POLICIES: tuple[str, ...] = ("expert", "imitation", "plan")
 PolicyName = Literal["expert", "imitation", "plan"]
@@ -108,7 +111,7 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
         model = load_model(checkpoint)
     frame_rate = 5
     if model is not None:  # the env runs at the model's image size and frame rate
-        image_size, frame_rate = tuple(model.config.data.image_size), model.config.data.frame_rate
+        image_size, frame_rate = tuple(model.io.data.image_size), model.io.data.frame_rate
     if command is None and policy != "expert" and scenario in ("highway", "merge", "racetrack"):
         command = "straight"  # a policy-driven ego keeps its lane unless told otherwise
     env = with_init_tracker(make_highway_env(scenario, image_size=image_size, frame_rate=frame_rate, seed=seed,
@@ -185,7 +188,7 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
         pixels [S, 3, H, W] uint8, actions [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
     """
     model = model.eval()
-    data = model.config.data
+    data = model.io.data
     steps = steps or data.future_frames
     n = pixels.shape[0]
     world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation",))
@@ -226,7 +229,7 @@ def _video_views(pixels: torch.Tensor, actions: torch.Tensor, *, model: PFPModel
     views = [("ego view", pixels.permute(0, 2, 3, 1).numpy())]
     if model is not None:
         seg = imagine_along(model, pixels, actions, reward=reward)
-        n_f, num_classes = seg.shape[1], model.config.data.num_classes
+        n_f, num_classes = seg.shape[1], model.io.data.num_classes
         for i in sorted({max(n_f // 2 - 1, 0), 0, n_f - 1}):
             views.append((f"imagined +{(i + 1) / frame_rate:.1f} s", colour_classes(seg[:, i], num_classes)))
     return views
@@ -244,7 +247,7 @@ def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneRew
         return
     pixels, actions, speeds, on_road, collided = frames
     views = _video_views(pixels, actions, model=model, reward=reward, frame_rate=frame_rate)
-    num_classes = model.config.data.num_classes if model is not None else len(PALETTE)
+    num_classes = model.io.data.num_classes if model is not None else len(PALETTE)
     n = len(pixels)
     status = [f"step {s + 1}/{n} · {s / frame_rate:.1f} s · speed {speeds[s]:.1f} m/s · "
               f"{'on road' if on_road[s] else 'OFF ROAD'} · {'COLLISION' if collided[s] else 'no collision'}"

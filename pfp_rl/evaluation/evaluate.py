@@ -5,7 +5,7 @@ For every held-out sequence the model sees the T past frames and predicts N_f fu
 - **Table 1** (future prediction): segmentation mean IoU (↑, pooled over the data set per horizon),
   depth SILog (↓, per image, averaged), flow EPE (↓, per image, averaged) and M_perception, the mean
   % improvement over *Repeat frame*, the baseline that repeats the present frame's labels for every
-  future frame. Rows: the baselines of :mod:`pfp_rl.baselines` (Repeat frame; constant motion, the
+  future frame. Rows: the baselines of :mod:`pfp_rl.evaluation.baselines` (Repeat frame; constant motion, the
   present frame warped along its last observed flow; the warp along the true future flows, an oracle
   that uses future labels); the model with one latent sample from the present distribution;
   with the mean latent; best of N samples (per sequence and task, the sample closest to the truth
@@ -32,8 +32,9 @@ from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, set_interaction_type
 
 from pfp_rl import keys
-from pfp_rl.baselines import BASELINE_LABELS, BASELINES, repeat_frame
-from pfp_rl.metrics import (
+from pfp_rl.config.parts import DataConfig
+from pfp_rl.evaluation.baselines import BASELINE_LABELS, BASELINES, repeat_frame
+from pfp_rl.evaluation.metrics import (
     PER_IMAGE_DISTANCES,
     PERCEPTION_TASKS,
     balanced_control_mae,
@@ -44,7 +45,7 @@ from pfp_rl.metrics import (
     m_perception,
     silog_per_image,
 )
-from pfp_rl.model import PFPModel
+from pfp_rl.models.pfp_model import PFPModel
 
 __all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown"]
 
@@ -121,8 +122,8 @@ def evaluate(
     """
     if num_samples < 2:
         raise ValueError(f"num_samples must be >= 2 (best-of-N and DDM compare samples), got {num_samples}.")
-    config = model.config
-    data = config.data
+    io = model.io
+    data = io.data
     t, n_f, n_c, k = data.present_index, data.future_frames, data.control_horizon, data.num_classes
     device = torch.device(device) if device is not None else next(model.parameters()).device
     model = model.to(device).eval()
@@ -136,7 +137,7 @@ def evaluate(
     sequences = 0
     for batch in batches:
         batch = batch.to(device)
-        _check_batch(batch, config)
+        _check_batch(batch, data)
         target = {key: (v.cpu() if v is not None else None) for key, v in _targets(batch, t, n_f).items()}
         seg_targets.append(torch.where(target["segmentation_valid"], target["segmentation"], -1))
         sequences += batch.shape[0]
@@ -185,9 +186,9 @@ def evaluate(
     }
     entropy = torch.cat(entropies) if entropies else None
     return {
-        "config": config.name,
-        "temporal_model": config.dynamics.model,
-        "probabilistic": config.distribution.probabilistic,
+        "config": io.name,
+        "temporal_model": io.temporal_model,
+        "probabilistic": io.probabilistic,
         "sequences": sequences,
         "num_samples": num_samples,
         "horizons": list(range(1, n_f + 1)),
@@ -211,8 +212,8 @@ def evaluate_checkpoint(
     seed: int = 1234,
 ) -> dict:
     """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`."""
-    from pfp_rl.training.checkpoint import load_model
     from pfp_rl.data.sources import fixed_batches
+    from pfp_rl.training.checkpoint import load_model
 
     model = load_model(checkpoint, device=device)
     batches = fixed_batches(data if isinstance(data, list) else [data], model.config, sequences=sequences,
@@ -255,11 +256,11 @@ def _m_perception(model: dict[str, float], baseline: dict[str, float]) -> float:
     return m_perception(model, baseline)
 
 
-def _check_batch(batch: TensorDictBase, config) -> None:
+def _check_batch(batch: TensorDictBase, data: DataConfig) -> None:
     s = batch.get(keys.PIXELS).shape[1] if batch.get(keys.PIXELS).ndim == 5 else 0
-    if batch.batch_dims != 1 or s < config.data.sequence_length:
+    if batch.batch_dims != 1 or s < data.sequence_length:
         raise ValueError(
-            f"Evaluation batches must be [B] with entries [B, S >= {config.data.sequence_length}, ...] "
+            f"Evaluation batches must be [B] with entries [B, S >= {data.sequence_length}, ...] "
             f"(T + N_f of the checkpoint's config), got batch {tuple(batch.batch_size)} and pixels "
             f"{tuple(batch.get(keys.PIXELS).shape)}."
         )

@@ -1,6 +1,6 @@
 """One palette and one legend for the segmentation classes, used by every picture of pfp_rl.
 
-The classes are those of ``pfp_rl.envs.bev.CLASSES``, spelled out here (as ``pfp_rl.baselines``
+The classes are those of ``pfp_rl.envs.bev.CLASSES``, spelled out here (as ``pfp_rl.evaluation.baselines``
 does) so that drawing a picture does not import highway-env; a test checks they agree. Pixels
 without a value (negative labels, depth not visible, flow invalid) get :data:`INVALID_COLOUR`, a teal
 grey that no class colour, depth colour (magma) or flow colour (full brightness) uses.

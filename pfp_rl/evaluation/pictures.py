@@ -3,7 +3,7 @@
 For each sequence, :func:`visualize` writes ``sequence_<i>.png``: columns are frames (T past, then
 N_f future); rows are the input images, the ground truth (segmentation, depth, flow), the
 constant-motion baseline's future segmentation (the present labels warped along the last observed
-flow, no learning: :func:`pfp_rl.baselines.constant_motion`; optional), then K futures sampled from
+flow, no learning: :func:`pfp_rl.evaluation.baselines.constant_motion`; optional), then K futures sampled from
 the present distribution (segmentation, depth, flow each). Beside every future row is its score
 against the truth over the N_f future frames, as ``pfp-rl eval`` computes it (mean IoU pooled over
 the frames, SILog and EPE per frame then averaged), and Repeat frame's, in green where the row beats
@@ -30,10 +30,10 @@ from tensordict import TensorDictBase
 
 from pfp_rl import keys
 from pfp_rl.evaluation import video
-from pfp_rl.baselines import constant_motion, repeat_frame
-from pfp_rl.metrics import PERCEPTION_TASKS, differential_entropy, epe_per_image, iou, silog_per_image
-from pfp_rl.model import PFPModel
+from pfp_rl.evaluation.baselines import constant_motion, repeat_frame
+from pfp_rl.evaluation.metrics import PERCEPTION_TASKS, differential_entropy, epe_per_image, iou, silog_per_image
 from pfp_rl.evaluation.palette import INVALID_COLOUR, colour_classes, legend_handles
+from pfp_rl.models.pfp_model import PFPModel
 
 __all__ = ["MIN_DEPTH", "colour_depth", "colour_flow", "flow_wheel", "depth_colour_bar", "future_scores",
            "score_note", "sequence_panels", "visualize"]
@@ -210,7 +210,7 @@ def sequence_panels(model: PFPModel, sequence: TensorDictBase, *, num_samples: i
     :func:`future_scores`}, "entropy": float | None, "times": [s per frame], "max_depth": m,
     "max_flow": px}``.
     """
-    data = model.config.data
+    data = model.io.data
     t, n_f, k = data.present_index, data.future_frames, data.num_classes
     present = model.with_latent_source("present").eval()
     with torch.no_grad():
@@ -381,7 +381,7 @@ def visualize(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    data = model.config.data
+    data = model.io.data
     h, w = data.image_size
     written: list[Path] = []
     for batch in batches:

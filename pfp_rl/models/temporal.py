@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pfp_rl.config import TEMPORAL_MODELS
+from pfp_rl.config.parts import TEMPORAL_MODELS
 from pfp_rl.models.layers import ResidualBlock2d, flatten_batch, unflatten_batch
 
 __all__ = [

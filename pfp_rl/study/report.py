@@ -122,7 +122,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "the test set per step; depth: SILog per image; flow: EPE in pixels per image. M_perception: mean % "
             "improvement over Repeat frame (the paper's baseline, our headline). Constant motion warps the present "
             "frame's labels along the last observed flow (t-1 -> t) at every step, with no learning "
-            "(`pfp_rl.baselines`, docs/BASELINES.md); the ego-centred scene scrolls, so it is a far stronger "
+            "(`pfp_rl.evaluation.baselines`, docs/BASELINES.md); the ego-centred scene scrolls, so it is a far stronger "
             "baseline, and every row's M_perception against it is shown too. The true-flow warp uses the future "
             "flow labels: an oracle bounding any model that warps the present, not a competitor. Probabilistic rows use one latent sample from the present distribution "
             "(the paper's inference); mean-latent and best-of-N are below.", "", _table1_md(tables), ""]

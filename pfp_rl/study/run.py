@@ -47,10 +47,10 @@ from typing import Any
 
 import torch
 
-from pfp_rl import keys
-from pfp_rl.config import PFPConfig
-from pfp_rl.machine import machine_info
 import pfp_rl.study.settings as study_settings
+from pfp_rl import keys
+from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.study.machine import machine_info
 from pfp_rl.study.settings import (
     DEFAULT_CHECKPOINTS,
     STUDY_SCENARIOS,
@@ -73,18 +73,16 @@ __all__ = [
 def _collect(path: Path, scenario: str, episodes: int, *, seed: int, settings: StudySettings,
              image_size: tuple[int, int]) -> dict:
     """The dataset at ``path`` with at least ``episodes`` episodes; continues an interrupted one."""
-    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, load_expert_data
+    from pfp_rl.data.dataset import MANIFEST, collect_until, read_manifest
 
-    kwargs = dict(image_size=image_size, duration=settings.duration, workers=settings.workers, progress=False)
     if (path / MANIFEST).exists():
-        _, manifest = load_expert_data(path)
-        if manifest["episodes"] >= episodes:
-            return manifest
-        log(f"  {path}: {manifest['episodes']}/{episodes} episodes, continuing")
-        return collect_expert_data(path, scenario, episodes - manifest["episodes"], **kwargs)[1]
-    if path.exists():  # killed before its first episode was written: nothing to keep
+        have = read_manifest(path)["episodes"]
+        if have < episodes:
+            log(f"  {path}: {have}/{episodes} episodes, continuing")
+    elif path.exists():  # killed before its first episode was written: nothing to keep
         shutil.rmtree(path)
-    return collect_expert_data(path, scenario, episodes, seed=seed, **kwargs)[1]
+    return collect_until(path, scenario, episodes, seed=seed, image_size=image_size, duration=settings.duration,
+                         workers=settings.workers, progress=False)
 
 
 def prepare_data(settings: StudySettings, root: Path, config: PFPConfig) -> dict[str, dict[str, dict]]:
@@ -123,7 +121,7 @@ def entropy_records(model, batches: dict[str, list]) -> list[dict[str, Any]]:
     from tensordict.nn import InteractionType, set_interaction_type
 
     from pfp_rl.envs.expert import STRAIGHT
-    from pfp_rl.metrics import differential_entropy
+    from pfp_rl.evaluation.metrics import differential_entropy
 
     present = model.with_latent_source("present").eval()
     records = []
@@ -147,10 +145,10 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     each variant then starts from it (:func:`pfp_rl.training.checkpoint.load_perception`). Resumable: an
     existing file is reused.
     """
-    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, save_perception
-    from pfp_rl.model import build_model
-    from pfp_rl.training.pretrain import pretrain_perception
     from pfp_rl.data.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.models.pfp_model import build_model
+    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, save_perception
+    from pfp_rl.training.pretrain import pretrain_perception
 
     config = settings.base_config()
     path = out / "perception" / PERCEPTION_CHECKPOINT
@@ -169,10 +167,10 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
 def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,
                 batches: dict[str, list], time_budget_s: float | None) -> dict | None:
     """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
-    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
-    from pfp_rl.evaluation.evaluate import evaluate
-    from pfp_rl.model import parameter_counts
     from pfp_rl.data.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.evaluation.evaluate import evaluate
+    from pfp_rl.models.pfp_model import parameter_counts
+    from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
     from pfp_rl.training.loop import train
 
     config = variant.config(settings.base_config())

@@ -14,7 +14,7 @@ from typing import Any
 
 import torch
 
-from pfp_rl.config import PFPConfig
+from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.study.variants import Variant, study_variants
 
 STUDY_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout", "highway")

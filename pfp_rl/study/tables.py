@@ -13,8 +13,8 @@ from typing import Any
 
 import torch
 
-from pfp_rl.baselines import BASELINE_LABELS
-from pfp_rl.metrics import PERCEPTION_TASKS
+from pfp_rl.evaluation.baselines import BASELINE_LABELS
+from pfp_rl.evaluation.metrics import PERCEPTION_TASKS
 from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study.variants import (
     ABLATION_LABELS,
@@ -51,7 +51,7 @@ def _perception(record: dict | None, method: str = "sample") -> dict | None:
 
 
 BASELINE_ROWS = ("repeat_frame", "constant_motion", "warp_true_flow")
-"""The baselines of :mod:`pfp_rl.baselines` shown above the models (the last one an oracle)."""
+"""The baselines of :mod:`pfp_rl.evaluation.baselines` shown above the models (the last one an oracle)."""
 
 
 def _baseline(variants: dict[str, dict], name: str = "repeat_frame") -> dict | None:
@@ -97,7 +97,7 @@ def _kendall_tau(a: list[float], b: list[float]) -> float | None:
 
 
 def _entropy_row(name: str, record: dict) -> dict[str, Any] | None:
-    from pfp_rl.metrics import auroc
+    from pfp_rl.evaluation.metrics import auroc
 
     records = record.get("entropy") or []
     if not records:

@@ -7,7 +7,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, PFPConfig
+from pfp_rl.config.parts import TEMPORAL_BLOCK_ABLATIONS
+from pfp_rl.config.pfp_config import PFPConfig
 
 TEMPORAL_LABELS: dict[str, str] = {
     "res3d": "Res. 3D conv", "convgru": "ConvGRU", "s3d": "Sep. Inception", "temporal_block": "Temporal Block (ours)",

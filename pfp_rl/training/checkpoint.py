@@ -19,7 +19,7 @@ key                content
 renames it over the target with ``os.replace``, so a crash mid-write leaves the previous file intact.
 
 Examples:
-    >>> from pfp_rl.model import build_model
+    >>> from pfp_rl.models import build_model
     >>> model = build_model("debug")
     >>> save_checkpoint("/tmp/pfp_ckpt.pt", model=model, step=0)  # doctest: +SKIP
     >>> load_model("/tmp/pfp_ckpt.pt").config.name  # doctest: +SKIP
@@ -37,8 +37,8 @@ import numpy as np
 import torch
 
 from pfp_rl.checksum import tensors_checksum
-from pfp_rl.config import PFPConfig
-from pfp_rl.model import PFPModel, build_model
+from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.models.pfp_model import PFPModel, build_model
 
 __all__ = ["CheckpointError", "save_checkpoint", "load_checkpoint", "load_model", "rng_state", "set_rng_state"]
 

@@ -12,7 +12,7 @@ rollouts, so it is off by default. On a GPU the fusions are worth more; measure 
 
 Examples:
     >>> from pfp_rl.config import PFPConfig
-    >>> from pfp_rl.model import build_model
+    >>> from pfp_rl.models import build_model
     >>> model = compile_model(build_model(PFPConfig.preset("debug")), parts=("decoders",))
 """
 from __future__ import annotations
@@ -22,7 +22,7 @@ from typing import Any
 
 from torch import nn
 
-from pfp_rl.model import PFPModel
+from pfp_rl.models.pfp_model import PFPModel
 
 COMPILABLE: tuple[str, ...] = ("perception", "dynamics", "present", "future", "predictor", "decoders", "control")
 """The parts :func:`compile_model` can compile (keys of ``PFPModel.parts``)."""

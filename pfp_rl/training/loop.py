@@ -1,4 +1,4 @@
-"""Training: optional perception pre-training, then the full model with :class:`~pfp_rl.losses.PFPLoss`.
+"""Training: optional perception pre-training, then the full model with :class:`~pfp_rl.objectives.PFPLoss`.
 
 :func:`train` is what ``pfp-rl train`` runs. One run lives in one folder::
 
@@ -31,6 +31,9 @@ from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
+from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.models.pfp_model import PFPModel, build_model
+from pfp_rl.objectives.pfp_loss import PFPLoss
 from pfp_rl.training.checkpoint import (
     PERCEPTION_CHECKPOINT,
     CheckpointError,
@@ -44,7 +47,6 @@ from pfp_rl.training.checkpoint import (
     set_rng_state,
 )
 from pfp_rl.training.compile import compile_model
-from pfp_rl.config import PFPConfig
 from pfp_rl.training.distributed import (
     DistInfo,
     any_rank,
@@ -54,8 +56,6 @@ from pfp_rl.training.distributed import (
     gather_digests,
     init_distributed,
 )
-from pfp_rl.losses import PFPLoss
-from pfp_rl.model import PFPModel, build_model
 from pfp_rl.training.pretrain import pretrain_perception
 
 __all__ = ["train", "TrainResult", "TrainingDiverged", "LOSS_NAMES", "sample_diversity"]
@@ -118,7 +118,7 @@ def sample_diversity(model: PFPModel, batch: TensorDictBase, *, samples: int = 4
     distribution's mean ``present_sigma`` and its mean differential entropy ``present_entropy``.
     All K samples run in one batched call on the batch expanded along a new leading dim.
     """
-    from pfp_rl.metrics import differential_entropy
+    from pfp_rl.evaluation.metrics import differential_entropy
 
     present = model.with_latent_source("present")
     out = present(batch.expand(samples, *batch.batch_size).clone(False))

@@ -16,11 +16,11 @@ import torch
 from tensordict import TensorDictBase
 
 from pfp_rl import keys
-from pfp_rl.config import PFPConfig
-from pfp_rl.loss_terms import huber_flow_loss, scale_invariant_depth_loss, top_k_cross_entropy
-from pfp_rl.metrics import epe_per_image, iou
-from pfp_rl.model import PFPModel
+from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.evaluation.metrics import epe_per_image, iou
 from pfp_rl.models.perception import SingleFrameHeads
+from pfp_rl.models.pfp_model import PFPModel
+from pfp_rl.objectives.terms import huber_flow_loss, scale_invariant_depth_loss, top_k_cross_entropy
 
 __all__ = ["pretrain_perception", "single_frame_iou", "observed_flow_epe"]
 

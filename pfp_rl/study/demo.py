@@ -22,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from pfp_rl.config import PFPConfig
+from pfp_rl.config.pfp_config import PFPConfig
 
 __all__ = ["DemoSize", "DEMO_SIZES", "run_demo"]
 
@@ -56,17 +56,6 @@ DEMO_SIZES = {
 }
 
 
-def _collect(path: Path, scenario: str, episodes: int, *, seed: int, size: DemoSize, image_size, workers: int,
-             progress: bool) -> None:
-    from pfp_rl.data.dataset import MANIFEST, collect_expert_data, read_manifest
-
-    have = read_manifest(path)["episodes"] if (path / MANIFEST).exists() else 0
-    if have >= episodes:
-        return
-    collect_expert_data(path, scenario, episodes - have, seed=seed + have, image_size=tuple(image_size),
-                        duration=size.duration, workers=workers, progress=progress)
-
-
 def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str | None = None, workers: int = 2,
              train_minutes: float | None = None, progress: bool = True, threads: int | None = 1) -> dict:
     """Collect, train, evaluate and visualize; returns (and writes) the summary with the stage times.
@@ -79,8 +68,8 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     if threads is not None:
         torch.set_num_threads(threads)
     from pfp_rl.evaluation.evaluate import evaluate_checkpoint, format_markdown, write_report
-    from pfp_rl.training.loop import train
     from pfp_rl.evaluation.pictures import visualize
+    from pfp_rl.training.loop import train
 
     size = DEMO_SIZES["quick" if quick else "full"]
     out = Path(out)
@@ -98,15 +87,16 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
 
     start = stage(f"1/4 collect expert data ({sum(size.episodes.values())} + {sum(size.test_episodes.values())} "
                   f"episodes, {workers} workers)")
+    from pfp_rl.data.dataset import collect_until
+
+    collect = dict(image_size=tuple(image_size), duration=size.duration, workers=workers, progress=progress)
     train_paths, test_paths = [], []
     for scenario, n in size.episodes.items():
         train_paths.append(out / "data" / scenario)
-        _collect(train_paths[-1], scenario, n, seed=0, size=size, image_size=image_size, workers=workers,
-                 progress=progress)
+        collect_until(train_paths[-1], scenario, n, seed=0, **collect)
     for scenario, n in size.test_episodes.items():
         test_paths.append(out / "data" / f"test_{scenario}")
-        _collect(test_paths[-1], scenario, n, seed=10_000, size=size, image_size=image_size, workers=workers,
-                 progress=progress)
+        collect_until(test_paths[-1], scenario, n, seed=10_000, **collect)
     times["collect"] = time.monotonic() - start
 
     minutes = train_minutes if train_minutes is not None else size.train_minutes
@@ -132,8 +122,8 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     times["evaluate"] = time.monotonic() - start
 
     start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
-    from pfp_rl.training.checkpoint import load_model
     from pfp_rl.data.sources import fixed_batches
+    from pfp_rl.training.checkpoint import load_model
 
     model = load_model(ckpt, device=device)
     batches = fixed_batches(test_paths, model.config, sequences=size.pictures, batch_size=size.pictures, seed=7)

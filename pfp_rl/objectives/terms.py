@@ -1,11 +1,11 @@
 """The per-term losses of the paper's section 3.6 as pure tensor functions.
 
-:mod:`pfp_rl.losses` wires them to TensorDict keys; here everything is tensor in, tensor out, with
+:mod:`pfp_rl.objectives` wires them to TensorDict keys; here everything is tensor in, tensor out, with
 an explicit batch of images ``N`` (flatten batch and time before calling).
 
 Examples:
     >>> import torch
-    >>> from pfp_rl.loss_terms import discounted_sum
+    >>> from pfp_rl.objectives.terms import discounted_sum
     >>> discounted_sum(torch.tensor([1.0, 1.0, 1.0]), gamma=0.5)
     tensor(1.7500)
 """

@@ -2,10 +2,10 @@
 
 The world model and the driving policy share perception and dynamics (section 3.5); with
 ``config.control.detach_dynamics`` the control loss never reaches them anyway. So the control head
-can be trained on its own on more expert data (DAgger's take-overs, :mod:`pfp_rl.dagger`) without
+can be trained on its own on more expert data (DAgger's take-overs, :mod:`pfp_rl.policies.dagger`) without
 changing a single prediction of the world model: :func:`fit_control_head` updates only
-``model.parts["control"]``, with torchrl's :class:`~pfp_rl.losses.ConditionalImitationLoss` on
-:meth:`~pfp_rl.model.PFPModel.control_actor` and windows of T + N_c - 1 frames (all the control
+``model.parts["control"]``, with torchrl's :class:`~pfp_rl.objectives.ConditionalImitationLoss` on
+:meth:`~pfp_rl.models.PFPModel.control_actor` and windows of T + N_c - 1 frames (all the control
 loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.data.sources.MixedSequenceSource`).
 
 Examples:
@@ -23,9 +23,9 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
-from pfp_rl.losses import ConditionalImitationLoss
-from pfp_rl.model import PFPModel
 from pfp_rl.data.sources import MixedSequenceSource, Paths, open_datasets
+from pfp_rl.models.pfp_model import PFPModel
+from pfp_rl.objectives.imitation_loss import ConditionalImitationLoss
 
 
 @dataclass
@@ -55,7 +55,7 @@ class _PastFrames(torch.nn.Module):
 def with_new_control_head(model: PFPModel, **control) -> PFPModel:
     """A copy of ``model`` with a freshly initialised control head of ``config.control`` changed by
     ``control`` (e.g. ``pool_size=4``) and every other part's weights (and freezing) as in ``model``."""
-    from pfp_rl.model import build_model
+    from pfp_rl.models.pfp_model import build_model
 
     config = model.config.replace(control=control)
     new = build_model(config, latent_source=model.latent_source)
@@ -69,19 +69,16 @@ def with_new_control_head(model: PFPModel, **control) -> PFPModel:
 
 def imitation_loss(model: PFPModel) -> ConditionalImitationLoss:
     """The control term of ``model``'s config as a LossModule on its :meth:`~PFPModel.control_actor`."""
-    cfg = model.config
     actor = TensorDictSequential(
-        TensorDictModule(_PastFrames(cfg.data.past_frames), in_keys=[keys.PIXELS], out_keys=[keys.PIXELS]),
+        TensorDictModule(_PastFrames(model.io.data.past_frames), in_keys=[keys.PIXELS], out_keys=[keys.PIXELS]),
         model.control_actor())
-    return ConditionalImitationLoss(
-        actor, present_index=cfg.data.present_index, control_horizon=cfg.data.control_horizon,
-        gamma_control=cfg.loss.gamma_control, lambda_control=1.0, speed_scale=cfg.control.speed_scale,
-        steering_scale=cfg.control.steering_scale)
+    # the head trains alone here: weight 1, whatever lambda_c the joint training used
+    return ConditionalImitationLoss.from_config(actor, model.config, lambda_control=1.0)
 
 
 def control_windows(model: PFPModel) -> int:
     """Frames a window needs for the control loss alone: T + N_c - 1."""
-    return model.config.data.past_frames + model.config.data.control_horizon - 1
+    return model.io.data.past_frames + model.io.data.control_horizon - 1
 
 
 @torch.no_grad()
@@ -112,11 +109,11 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
     length = control_windows(model)
     batch_size = batch_size or cfg.train.batch_size
     source = MixedSequenceSource(open_datasets(data, cfg, sequence_length=length), sequence_length=length,
-                                 batch_size=batch_size, present_index=cfg.data.present_index)
+                                 batch_size=batch_size, present_index=model.io.data.present_index)
     heldout = []
     if eval_data is not None:
         held = MixedSequenceSource(open_datasets(eval_data, cfg, sequence_length=length), sequence_length=length,
-                                   batch_size=batch_size, present_index=cfg.data.present_index, balanced=False)
+                                   batch_size=batch_size, present_index=model.io.data.present_index, balanced=False)
         state = torch.get_rng_state()
         torch.manual_seed(1234)
         heldout = [held() for _ in range(math.ceil(eval_sequences / batch_size))]

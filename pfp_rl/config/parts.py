@@ -1,22 +1,19 @@
-"""Configuration: frozen nested dataclasses, one per part, with presets.
-
-Only :func:`pfp_rl.model.build_model` reads the config tree; modules take explicit keyword
-arguments. Every field is validated in ``__post_init__`` with the offending value in the message.
+"""The parts of a :class:`~pfp_rl.config.PFPConfig`: frozen dataclasses, one per part of the model, its
+data, losses and training. Every field is validated in ``__post_init__`` with the offending value in
+the message.
 
 Examples:
-    >>> from pfp_rl.config import PFPConfig
-    >>> cfg = PFPConfig.preset("debug")
-    >>> cfg.data.sequence_length == cfg.data.past_frames + cfg.data.future_frames
-    True
-    >>> cfg = cfg.replace(dynamics={"model": "convgru"})
+    >>> from pfp_rl.config.parts import DataConfig
+    >>> DataConfig(past_frames=3, future_frames=4).sequence_length
+    7
 """
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
-from pfp_rl.presets import PRESET_PARTS
+from pfp_rl.config.presets import PRESET_PARTS
 
 TemporalModelName = Literal["temporal_block", "res3d", "convgru", "s3d", "static"]
 TEMPORAL_MODELS: tuple[str, ...] = ("temporal_block", "res3d", "convgru", "s3d", "static")
@@ -31,13 +28,14 @@ TEMPORAL_BLOCK_ABLATIONS: dict[str, dict[str, bool]] = {
 PRESETS: tuple[str, ...] = tuple(PRESET_PARTS)
 
 
-def _check(condition: bool, message: str) -> None:
+def require(condition: bool, message: str) -> None:
+    """Raise ``ValueError(message)`` unless ``condition``: how every field check reports its value."""
     if not condition:
         raise ValueError(message)
 
 
 def _positive_ints(name: str, values: tuple[int, ...], *, allow_empty: bool = False) -> None:
-    _check(
+    require(
         isinstance(values, tuple) and (allow_empty or len(values) > 0)
         and all(isinstance(v, int) and v > 0 for v in values),
         f"{name} must be a {'possibly empty ' if allow_empty else 'non-empty '}tuple of positive "
@@ -67,17 +65,17 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         _positive_ints("data.image_size", tuple(self.image_size))
-        _check(len(self.image_size) == 2, f"data.image_size must be (H, W), got {self.image_size!r}.")
-        _check(self.num_classes >= 2, f"data.num_classes must be >= 2, got {self.num_classes}.")
-        _check(self.past_frames >= 1, f"data.past_frames must be >= 1, got {self.past_frames}.")
-        _check(self.future_frames >= 1, f"data.future_frames must be >= 1, got {self.future_frames}.")
-        _check(
+        require(len(self.image_size) == 2, f"data.image_size must be (H, W), got {self.image_size!r}.")
+        require(self.num_classes >= 2, f"data.num_classes must be >= 2, got {self.num_classes}.")
+        require(self.past_frames >= 1, f"data.past_frames must be >= 1, got {self.past_frames}.")
+        require(self.future_frames >= 1, f"data.future_frames must be >= 1, got {self.future_frames}.")
+        require(
             1 <= self.control_horizon <= self.future_frames + 1,
             f"data.control_horizon must be in [1, future_frames + 1 = {self.future_frames + 1}], "
             f"got {self.control_horizon}.",
         )
-        _check(self.num_commands >= 1, f"data.num_commands must be >= 1, got {self.num_commands}.")
-        _check(isinstance(self.frame_rate, int) and self.frame_rate >= 1,
+        require(self.num_commands >= 1, f"data.num_commands must be >= 1, got {self.num_commands}.")
+        require(isinstance(self.frame_rate, int) and self.frame_rate >= 1,
                f"data.frame_rate must be a positive int (Hz), got {self.frame_rate!r}.")
 
     @property
@@ -114,9 +112,9 @@ class PerceptionConfig:
 
     def __post_init__(self) -> None:
         _positive_ints("perception.stage_channels", self.stage_channels)
-        _check(self.blocks_per_stage >= 0, f"perception.blocks_per_stage must be >= 0, got {self.blocks_per_stage}.")
-        _check(self.out_channels > 0, f"perception.out_channels must be > 0, got {self.out_channels}.")
-        _check(self.motion_channels > 0, f"perception.motion_channels must be > 0, got {self.motion_channels}.")
+        require(self.blocks_per_stage >= 0, f"perception.blocks_per_stage must be >= 0, got {self.blocks_per_stage}.")
+        require(self.out_channels > 0, f"perception.out_channels must be > 0, got {self.out_channels}.")
+        require(self.motion_channels > 0, f"perception.motion_channels must be > 0, got {self.motion_channels}.")
 
     @property
     def downsample(self) -> int:
@@ -139,20 +137,20 @@ class DynamicsConfig:
     """Temporal Block variant of appendix A.3, one of ``TEMPORAL_BLOCK_ABLATIONS`` ("v" = ours)."""
 
     def __post_init__(self) -> None:
-        _check(
+        require(
             self.model in TEMPORAL_MODELS,
             f"Unknown temporal model {self.model!r}; expected one of {TEMPORAL_MODELS}.",
         )
         _positive_ints("dynamics.channels", self.channels)
         _positive_ints("dynamics.kernel", tuple(self.kernel))
-        _check(len(self.kernel) == 3, f"dynamics.kernel must be (k_t, k_s, k_s), got {self.kernel!r}.")
-        _check(self.residual_convs >= 0, f"dynamics.residual_convs must be >= 0, got {self.residual_convs}.")
-        _check(
+        require(len(self.kernel) == 3, f"dynamics.kernel must be (k_t, k_s, k_s), got {self.kernel!r}.")
+        require(self.residual_convs >= 0, f"dynamics.residual_convs must be >= 0, got {self.residual_convs}.")
+        require(
             self.ablation in TEMPORAL_BLOCK_ABLATIONS,
             f"Unknown Temporal Block ablation {self.ablation!r}; expected one of "
             f"{tuple(TEMPORAL_BLOCK_ABLATIONS)}.",
         )
-        _check(
+        require(
             self.ablation == "v" or self.model == "temporal_block",
             f"dynamics.ablation={self.ablation!r} applies to the Temporal Block only, got model={self.model!r}; "
             "use ablation='v' with the comparison models.",
@@ -189,9 +187,9 @@ class DistributionConfig:
     """Floor on sigma, so the KL and the entropy stay finite."""
 
     def __post_init__(self) -> None:
-        _check(self.latent_dim > 0, f"distribution.latent_dim must be > 0, got {self.latent_dim}.")
+        require(self.latent_dim > 0, f"distribution.latent_dim must be > 0, got {self.latent_dim}.")
         _positive_ints("distribution.channels", self.channels)
-        _check(self.min_scale > 0, f"distribution.min_scale must be > 0, got {self.min_scale}.")
+        require(self.min_scale > 0, f"distribution.min_scale must be > 0, got {self.min_scale}.")
 
 
 @dataclass(frozen=True)
@@ -208,9 +206,9 @@ class FutureConfig:
     """Size of the action, (acceleration, steering)."""
 
     def __post_init__(self) -> None:
-        _check(self.layers >= 1, f"future.layers must be >= 1, got {self.layers}.")
-        _check(self.residual_convs >= 0, f"future.residual_convs must be >= 0, got {self.residual_convs}.")
-        _check(self.action_dim >= 1, f"future.action_dim must be >= 1, got {self.action_dim}.")
+        require(self.layers >= 1, f"future.layers must be >= 1, got {self.layers}.")
+        require(self.residual_convs >= 0, f"future.residual_convs must be >= 0, got {self.residual_convs}.")
+        require(self.action_dim >= 1, f"future.action_dim must be >= 1, got {self.action_dim}.")
 
 
 PresentPath = Literal["none", "repeat", "warp"]
@@ -242,13 +240,13 @@ class DecoderConfig:
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
-        _check(len(self.channels) == 3, f"decoder.channels must have 3 entries, got {self.channels!r}.")
-        _check(self.present_path in PRESENT_PATHS,
+        require(len(self.channels) == 3, f"decoder.channels must have 3 entries, got {self.channels!r}.")
+        require(self.present_path in PRESENT_PATHS,
                f"Unknown decoder.present_path {self.present_path!r}; expected one of {PRESENT_PATHS}.")
-        _check(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
+        require(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
                f"decoder.pinned_class must be a class index or -1 (none), got {self.pinned_class!r}.")
         for flag in ("rigid_flow", "present_flow"):
-            _check(not getattr(self, flag) or self.present_path == "warp",
+            require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
 
 
@@ -278,9 +276,9 @@ class ControlConfig:
 
     def __post_init__(self) -> None:
         for name in ("speed_scale", "steering_scale"):
-            _check(getattr(self, name) > 0, f"control.{name} must be > 0, got {getattr(self, name)}.")
+            require(getattr(self, name) > 0, f"control.{name} must be > 0, got {getattr(self, name)}.")
         _positive_ints("control.conv_channels", self.conv_channels)
-        _check(isinstance(self.pool_size, int) and self.pool_size >= 1,
+        require(isinstance(self.pool_size, int) and self.pool_size >= 1,
                f"control.pool_size must be a positive int, got {self.pool_size!r}.")
         _positive_ints("control.trunk", self.trunk, allow_empty=True)
         _positive_ints("control.branch", self.branch, allow_empty=True)
@@ -306,12 +304,12 @@ class LossConfig:
     def __post_init__(self) -> None:
         for name in ("gamma_future", "gamma_control"):
             value = getattr(self, name)
-            _check(0 < value <= 1, f"loss.{name} must be in (0, 1], got {value}.")
-        _check(0 < self.top_k_ratio <= 1, f"loss.top_k_ratio must be in (0, 1], got {self.top_k_ratio}.")
-        _check(self.flow_huber_delta > 0, f"loss.flow_huber_delta must be > 0, got {self.flow_huber_delta}.")
+            require(0 < value <= 1, f"loss.{name} must be in (0, 1], got {value}.")
+        require(0 < self.top_k_ratio <= 1, f"loss.top_k_ratio must be in (0, 1], got {self.top_k_ratio}.")
+        require(self.flow_huber_delta > 0, f"loss.flow_huber_delta must be > 0, got {self.flow_huber_delta}.")
         for f in dataclasses.fields(self):
             if f.name.startswith("lambda_"):
-                _check(getattr(self, f.name) >= 0, f"loss.{f.name} must be >= 0, got {getattr(self, f.name)}.")
+                require(getattr(self, f.name) >= 0, f"loss.{f.name} must be >= 0, got {getattr(self, f.name)}.")
 
 
 @dataclass(frozen=True)
@@ -330,87 +328,13 @@ class TrainConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        _check(self.lr > 0, f"train.lr must be > 0, got {self.lr}.")
+        require(self.lr > 0, f"train.lr must be > 0, got {self.lr}.")
         for name in ("batch_size", "steps", "eval_every", "checkpoint_every", "log_every"):
-            _check(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}.")
-        _check(self.grad_clip > 0, f"train.grad_clip must be > 0, got {self.grad_clip}.")
-        _check(self.pretrain_steps >= 0, f"train.pretrain_steps must be >= 0, got {self.pretrain_steps}.")
+            require(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}.")
+        require(self.grad_clip > 0, f"train.grad_clip must be > 0, got {self.grad_clip}.")
+        require(self.pretrain_steps >= 0, f"train.pretrain_steps must be >= 0, got {self.pretrain_steps}.")
 
 
-@dataclass(frozen=True)
-class PFPConfig:
-    """The whole model, its data needs, losses and training."""
-
-    data: DataConfig = field(default_factory=DataConfig)
-    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
-    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
-    distribution: DistributionConfig = field(default_factory=DistributionConfig)
-    future: FutureConfig = field(default_factory=FutureConfig)
-    decoder: DecoderConfig = field(default_factory=DecoderConfig)
-    control: ControlConfig = field(default_factory=ControlConfig)
-    loss: LossConfig = field(default_factory=LossConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-    name: str = "custom"
-
-    def __post_init__(self) -> None:
-        _check(not self.decoder.present_flow or self.data.past_frames >= 2,
-               f"decoder.present_flow=True reads frames (t-1, t): it needs data.past_frames >= 2, got "
-               f"{self.data.past_frames}.")
-        stages = len(self.perception.stage_channels)
-        _check(-1 <= self.decoder.present_stage < stages,
-               f"decoder.present_stage must be -1 (the semantic output) or a perception stage in [0, {stages - 1}], "
-               f"got {self.decoder.present_stage}.")
-        h, w = self.data.image_size
-        down = self.perception.downsample
-        _check(
-            h % down == 0 and w % down == 0,
-            f"data.image_size {self.data.image_size} must be divisible by the perception "
-            f"downsampling {down} (2 ** len(perception.stage_channels)); pick e.g. "
-            f"{(max(down, h // down * down), max(down, w // down * down))}.",
-        )
-        _check(
-            h // down >= 4 and w // down >= 4,
-            f"perception features of {h // down}x{w // down} are too small for the distributions' "
-            f"two stride-2 convolutions; use a larger image or fewer perception stages.",
-        )
-
-    @property
-    def feature_size(self) -> tuple[int, int]:
-        """(h, w) of perception and dynamics features."""
-        down = self.perception.downsample
-        return self.data.image_size[0] // down, self.data.image_size[1] // down
-
-    @staticmethod
-    def preset(name: str) -> PFPConfig:
-        """The ``debug`` (tiny, tests), ``cpu`` (2 CPU cores, 64x64) or ``paper`` config."""
-        if name not in PRESET_PARTS:
-            raise ValueError(f"Unknown preset {name!r}; expected one of {PRESETS}.")
-        return PFPConfig(name=name).replace(**PRESET_PARTS[name])
-
-    def replace(self, **parts: dict[str, Any] | Any) -> PFPConfig:
-        """A copy with some fields changed: ``cfg.replace(dynamics={"model": "s3d"})``."""
-        changes = {}
-        for key, value in parts.items():
-            current = getattr(self, key)
-            changes[key] = dataclasses.replace(current, **value) if isinstance(value, dict) else value
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> PFPConfig:
-        """Inverse of :meth:`to_dict` (lists from JSON become tuples)."""
-        parts = {}
-        for f in dataclasses.fields(cls):
-            if f.name not in d:
-                continue
-            if f.name == "name":
-                parts["name"] = d["name"]
-                continue
-            part_cls = f.default_factory  # type: ignore[misc]
-            known = {g.name for g in dataclasses.fields(part_cls)}
-            unknown = set(d[f.name]) - known
-            _check(not unknown, f"Unknown fields {sorted(unknown)} in config part {f.name!r}.")
-            parts[f.name] = part_cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d[f.name].items()})
-        return cls(**parts)
+__all__ = ["PRESETS", "TEMPORAL_BLOCK_ABLATIONS", "TEMPORAL_MODELS", "ControlConfig", "DataConfig", "DecoderConfig",
+           "DistributionConfig", "DynamicsConfig", "FutureConfig", "LossConfig", "PerceptionConfig", "PresentPath",
+           "TemporalModelName", "TrainConfig", "require"]

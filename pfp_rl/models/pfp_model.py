@@ -17,22 +17,16 @@ can fix the future.
 """
 from __future__ import annotations
 
-from typing import Literal
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import (
-    InteractionType,
-    ProbabilisticTensorDictModule,
-    TensorDictModule,
-    TensorDictModuleBase,
-    TensorDictSequential,
-)
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
-from torchrl.modules import IndependentNormal
 
 from pfp_rl import keys
-from pfp_rl.config import TEMPORAL_BLOCK_ABLATIONS, PFPConfig
+from pfp_rl.config.parts import TEMPORAL_BLOCK_ABLATIONS, DataConfig
+from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
@@ -43,124 +37,56 @@ from pfp_rl.models.layers import Freezable
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
 from pfp_rl.models.rigid_flow import RigidFlowHead
+from pfp_rl.models.stages import (
+    LATENT_SOURCES,
+    FutureRollout,
+    LatentSampler,
+    LatentSource,
+    OptionalStage,
+    PresentControl,
+)
 
-LatentSource = Literal["future", "present", "none"]
-LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
 
+@dataclass(frozen=True)
+class ModelIO:
+    """What the users of a built model need to know of it, read off its config in one place.
 
-class FutureRollout(nn.Module):
-    """Runs G from the present dynamics feature for N_f steps.
-
-    Shapes:
-        dynamics [*, S, C_d, h, w], latent [*, L], action [*, S, A] (only if action-conditioned)
-        -> future features [*, N_f, C_d, h, w]; the action of future step i is the one taken at
-        frame t + i - 1.
+    Attributes:
+        name: the config's name (a preset, or ``"custom"``).
+        data: the frames, image size, classes, commands and frame rate it reads and predicts.
+        temporal_model: the dynamics module (``"temporal_block"``, ...).
+        probabilistic: whether it has present/future distributions (else the latent is 0).
+        latent_dim: L, the latent's size.
+        action_conditioned: whether the future predictor reads the action.
+        action_dim: the action's size (read only when action-conditioned).
+        hidden_shape: ``(layers, C_d, h, w)`` of the future predictor's state for one rollout.
     """
 
-    def __init__(self, predictor: FuturePredictor, *, present_index: int, future_frames: int) -> None:
-        super().__init__()
-        self.predictor = predictor
-        self.present_index = present_index
-        self.future_frames = future_frames
+    name: str
+    data: DataConfig
+    temporal_model: str
+    probabilistic: bool
+    latent_dim: int
+    action_conditioned: bool
+    action_dim: int
+    hidden_shape: tuple[int, int, int, int]
 
-    def forward(self, dynamics: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
-        t = self.present_index
-        actions = None
-        if action is not None:
-            actions = action[..., t : t + self.future_frames, :]
-            if actions.shape[-2] < self.future_frames:
-                raise ValueError(
-                    f"An action-conditioned rollout of {self.future_frames} steps needs actions for frames "
-                    f"{t}..{t + self.future_frames - 1}; got 'action' of shape {tuple(action.shape)}."
-                )
-        return self.predictor.rollout(latent, dynamics[..., t, :, :, :], steps=self.future_frames, actions=actions)
-
-
-class PresentControl(nn.Module):
-    """The control head on z_t with the present frame's command.
-
-    With ``detach_dynamics`` the head reads z_t without a gradient path back into the dynamics and
-    perception (``config.control.detach_dynamics``).
-
-    Shapes:
-        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*] -> 4 tensors [*, 1]
-    """
-
-    def __init__(self, head: ControlHead, *, present_index: int, detach_dynamics: bool = False) -> None:
-        super().__init__()
-        self.head = head
-        self.present_index = present_index
-        self.detach_dynamics = detach_dynamics
-
-    def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        lead = dynamics.shape[:-4]
-        if command.ndim == len(lead) + 1:  # one command per frame (any number of frames): the present's
-            command = command[..., self.present_index]
-        z = dynamics[..., self.present_index, :, :, :]
-        out = self.head(z.detach() if self.detach_dynamics else z, command)
-        return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
-
-
-class _Optional(TensorDictModuleBase):
-    """Runs the wrapped module only when ``active``: views of one model share the weights."""
-
-    def __init__(self, module: TensorDictModule, *, active: bool) -> None:
-        super().__init__()
-        self.module = module
-        self.active = active
-        self.in_keys = module.in_keys
-        self.out_keys = module.out_keys
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self.module(tensordict) if self.active else tensordict
-
-
-class LatentSampler(TensorDictModuleBase):
-    """Writes ``"latent"`` [*, L]: respects an injected one, else draws it from ``source``.
-
-    ``"none"`` always writes zeros (the deterministic model ignores any injected latent).
-    """
-
-    def __init__(self, source: LatentSource, *, latent_dim: int) -> None:
-        super().__init__()
-        if source not in LATENT_SOURCES:
-            raise ValueError(f"Unknown latent source {source!r}; expected one of {LATENT_SOURCES}.")
-        self.source = source
-        self.latent_dim = latent_dim
-        self.in_keys = [] if source == "none" else [(source, "loc"), (source, "scale")]
-        self.out_keys = [keys.LATENT]
-        self.sampler = None
-        if source != "none":
-            self.sampler = ProbabilisticTensorDictModule(
-                in_keys={"loc": (source, "loc"), "scale": (source, "scale")},
-                out_keys=[keys.LATENT],
-                distribution_class=IndependentNormal,
-                default_interaction_type=InteractionType.RANDOM,
-            )
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        lead = tensordict.get(keys.DYNAMICS).shape[:-4]
-        if self.sampler is None:
-            zeros = torch.zeros(*lead, self.latent_dim, device=tensordict.device or tensordict.get(keys.DYNAMICS).device)
-            return tensordict.set(keys.LATENT, zeros)
-        if keys.LATENT in tensordict.keys():
-            latent = tensordict.get(keys.LATENT)
-            if latent.shape != (*lead, self.latent_dim):
-                raise ValueError(
-                    f"Injected 'latent' must have shape {(*lead, self.latent_dim)}, got {tuple(latent.shape)}."
-                )
-            return tensordict
-        missing = [k for k in self.in_keys if k not in tensordict.keys(include_nested=True)]
-        if missing:
-            raise ValueError(f"Latent source {self.source!r} needs {missing}, which the model did not compute.")
-        return self.sampler(tensordict)
+    @classmethod
+    def of(cls, config: PFPConfig) -> ModelIO:
+        fh, fw = config.feature_size
+        return cls(name=config.name, data=config.data, temporal_model=config.dynamics.model,
+                   probabilistic=config.distribution.probabilistic, latent_dim=config.distribution.latent_dim,
+                   action_conditioned=config.future.action_conditioning, action_dim=config.future.action_dim,
+                   hidden_shape=(config.future.layers, config.dynamics.out_channels, fh, fw))
 
 
 class PFPModel(TensorDictSequential):
     """The assembled network. Build it with :func:`build_model`.
 
     Attributes:
-        config: the :class:`~pfp_rl.config.PFPConfig` it was built from.
+        config: the :class:`~pfp_rl.config.PFPConfig` it was built from (to save, copy or rebuild it;
+            what it reads and predicts is :attr:`io`).
+        io: the :class:`ModelIO`: what it reads and predicts.
         latent_source: where the latent comes from in this view.
         parts: the plain ``nn.Module`` of each part, by name.
     """
@@ -173,6 +99,7 @@ class PFPModel(TensorDictSequential):
         stages = _stages(config, parts, latent_source)
         super().__init__(*stages)
         self.config = config
+        self.io = ModelIO.of(config)
         self.latent_source = latent_source
         self._parts = dict(parts)
 
@@ -264,6 +191,27 @@ class PFPModel(TensorDictSequential):
         control = next(m for m in stages if keys.CONTROL_SPEED in m.out_keys)
         return TensorDictSequential(stages[0], stages[1], control)
 
+    def latent_encoder(self) -> TensorDictSequential:
+        """Perception -> dynamics -> present distribution -> latent: what an imagined rollout starts from,
+        sharing this model's weights (the latent from P, or 0 for a deterministic model).
+
+        Shapes:
+            ``"pixels"`` [*, T, 3, H, W] -> ``"dynamics"`` [*, T, C_d, h, w], ``"latent"`` [*, L]
+        """
+        context, futures = self.with_latent_source("present")._stages()
+        return TensorDictSequential(*context, futures[0])
+
+    @property
+    def future_predictor(self) -> FuturePredictor:
+        """The ConvGRU future predictor (``"predictor"`` part): state from the present, one step per frame."""
+        return self._parts["predictor"]
+
+    @property
+    def decoders(self) -> nn.Module:
+        """The decoding stage: :attr:`present_path` when the future is anchored on the present frame, else
+        the plain :class:`~pfp_rl.models.decoders.FutureDecoders`."""
+        return self.present_path or self._parts["decoders"]
+
     def _stages(self) -> tuple[list[nn.Module], list[nn.Module]]:
         """The model's stages before the latent sampler (the context) and from it on (the futures)."""
         stages = list(self.module)
@@ -322,14 +270,14 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
     ]
     if config.distribution.probabilistic:
         stages.append(
-            _Optional(
+            OptionalStage(
                 TensorDictModule(parts["present"], in_keys=[keys.DYNAMICS],
                                  out_keys=[keys.PRESENT_LOC, keys.PRESENT_SCALE]),
                 active=True,
             )
         )
         stages.append(
-            _Optional(
+            OptionalStage(
                 TensorDictModule(parts["future"], in_keys=[keys.DYNAMICS], out_keys=[keys.FUTURE_LOC, keys.FUTURE_SCALE]),
                 active=source == "future",
             )
@@ -430,3 +378,6 @@ def build_model(config: PFPConfig | str, *, latent_source: LatentSource = "prese
 def parameter_counts(model: PFPModel) -> dict[str, int]:
     """Trainable parameters of each part, by name."""
     return {name: sum(p.numel() for p in part.parameters()) for name, part in model.parts.items()}
+
+
+__all__ = ["ModelIO", "PFPModel", "build_model", "build_parts", "check_model_input", "parameter_counts"]

@@ -33,11 +33,12 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys
-from pfp_rl.training.checkpoint import checkpoint_config, load_checkpoint, load_model
-from pfp_rl.config import DataConfig
+from pfp_rl.config.parts import DataConfig
 from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
 from pfp_rl.envs.scenarios import get_scenario
-from pfp_rl.policies import ImitationPolicy, with_init_tracker
+from pfp_rl.policies.history import with_init_tracker
+from pfp_rl.policies.imitation_policy import ImitationPolicy
+from pfp_rl.training.checkpoint import checkpoint_config, load_checkpoint, load_model
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,7 @@ def collect_dagger_episode(scenario: str, seed: int, *, settings: DaggerSettings
     """
     torch.set_num_threads(1)  # workers run side by side
     model = load_model(settings.checkpoint)
-    data = model.config.data
+    data = model.io.data
     settings.check(image_size, frame_rate, data)
     command = "straight" if get_scenario(scenario).kind == "highway" else None
     env = with_init_tracker(make_highway_env(scenario, image_size=image_size, metres_per_pixel=metres_per_pixel,

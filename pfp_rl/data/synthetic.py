@@ -8,7 +8,7 @@ import torch
 from tensordict import TensorDict
 
 from pfp_rl import keys
-from pfp_rl.config import PFPConfig
+from pfp_rl.config.pfp_config import PFPConfig
 
 
 def random_batch(

@@ -1,0 +1,130 @@
+"""The TensorDict stages that :class:`~pfp_rl.models.PFPModel` wraps around its parts: the future rollout
+from the present state, the control head on the present frame, an optional stage, and the latent sampler.
+"""
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, ProbabilisticTensorDictModule, TensorDictModule, TensorDictModuleBase
+from torch import nn
+from torchrl.modules import IndependentNormal
+
+from pfp_rl import keys
+from pfp_rl.models.control import ControlHead
+from pfp_rl.models.future import FuturePredictor
+
+LatentSource = Literal["future", "present", "none"]
+LATENT_SOURCES: tuple[str, ...] = ("future", "present", "none")
+
+
+class FutureRollout(nn.Module):
+    """Runs G from the present dynamics feature for N_f steps.
+
+    Shapes:
+        dynamics [*, S, C_d, h, w], latent [*, L], action [*, S, A] (only if action-conditioned)
+        -> future features [*, N_f, C_d, h, w]; the action of future step i is the one taken at
+        frame t + i - 1.
+    """
+
+    def __init__(self, predictor: FuturePredictor, *, present_index: int, future_frames: int) -> None:
+        super().__init__()
+        self.predictor = predictor
+        self.present_index = present_index
+        self.future_frames = future_frames
+
+    def forward(self, dynamics: torch.Tensor, latent: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        t = self.present_index
+        actions = None
+        if action is not None:
+            actions = action[..., t : t + self.future_frames, :]
+            if actions.shape[-2] < self.future_frames:
+                raise ValueError(
+                    f"An action-conditioned rollout of {self.future_frames} steps needs actions for frames "
+                    f"{t}..{t + self.future_frames - 1}; got 'action' of shape {tuple(action.shape)}."
+                )
+        return self.predictor.rollout(latent, dynamics[..., t, :, :, :], steps=self.future_frames, actions=actions)
+
+
+class PresentControl(nn.Module):
+    """The control head on z_t with the present frame's command.
+
+    With ``detach_dynamics`` the head reads z_t without a gradient path back into the dynamics and
+    perception (``config.control.detach_dynamics``).
+
+    Shapes:
+        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*] -> 4 tensors [*, 1]
+    """
+
+    def __init__(self, head: ControlHead, *, present_index: int, detach_dynamics: bool = False) -> None:
+        super().__init__()
+        self.head = head
+        self.present_index = present_index
+        self.detach_dynamics = detach_dynamics
+
+    def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        lead = dynamics.shape[:-4]
+        if command.ndim == len(lead) + 1:  # one command per frame (any number of frames): the present's
+            command = command[..., self.present_index]
+        z = dynamics[..., self.present_index, :, :, :]
+        out = self.head(z.detach() if self.detach_dynamics else z, command)
+        return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
+
+
+class OptionalStage(TensorDictModuleBase):
+    """Runs the wrapped module only when ``active``: views of one model share the weights."""
+
+    def __init__(self, module: TensorDictModule, *, active: bool) -> None:
+        super().__init__()
+        self.module = module
+        self.active = active
+        self.in_keys = module.in_keys
+        self.out_keys = module.out_keys
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return self.module(tensordict) if self.active else tensordict
+
+
+class LatentSampler(TensorDictModuleBase):
+    """Writes ``"latent"`` [*, L]: respects an injected one, else draws it from ``source``.
+
+    ``"none"`` always writes zeros (the deterministic model ignores any injected latent).
+    """
+
+    def __init__(self, source: LatentSource, *, latent_dim: int) -> None:
+        super().__init__()
+        if source not in LATENT_SOURCES:
+            raise ValueError(f"Unknown latent source {source!r}; expected one of {LATENT_SOURCES}.")
+        self.source = source
+        self.latent_dim = latent_dim
+        self.in_keys = [] if source == "none" else [(source, "loc"), (source, "scale")]
+        self.out_keys = [keys.LATENT]
+        self.sampler = None
+        if source != "none":
+            self.sampler = ProbabilisticTensorDictModule(
+                in_keys={"loc": (source, "loc"), "scale": (source, "scale")},
+                out_keys=[keys.LATENT],
+                distribution_class=IndependentNormal,
+                default_interaction_type=InteractionType.RANDOM,
+            )
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        lead = tensordict.get(keys.DYNAMICS).shape[:-4]
+        if self.sampler is None:
+            zeros = torch.zeros(*lead, self.latent_dim, device=tensordict.device or tensordict.get(keys.DYNAMICS).device)
+            return tensordict.set(keys.LATENT, zeros)
+        if keys.LATENT in tensordict.keys():
+            latent = tensordict.get(keys.LATENT)
+            if latent.shape != (*lead, self.latent_dim):
+                raise ValueError(
+                    f"Injected 'latent' must have shape {(*lead, self.latent_dim)}, got {tuple(latent.shape)}."
+                )
+            return tensordict
+        missing = [k for k in self.in_keys if k not in tensordict.keys(include_nested=True)]
+        if missing:
+            raise ValueError(f"Latent source {self.source!r} needs {missing}, which the model did not compute.")
+        return self.sampler(tensordict)
+
+
+__all__ = ["LATENT_SOURCES", "FutureRollout", "LatentSampler", "LatentSource", "OptionalStage", "PresentControl"]
