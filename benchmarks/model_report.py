@@ -28,6 +28,7 @@ from pfp_rl import keys  # noqa: E402
 from pfp_rl.data.dataset import MANIFEST  # noqa: E402
 from pfp_rl.data.sources import fixed_batches  # noqa: E402
 from pfp_rl.envs.bev import CLASSES  # noqa: E402
+from pfp_rl.evaluation.markdown import markdown_table  # noqa: E402
 from pfp_rl.evaluation.baselines import repeat_frame  # noqa: E402
 from pfp_rl.evaluation.evaluate import evaluate  # noqa: E402
 from pfp_rl.evaluation.metrics import auroc, iou  # noqa: E402
@@ -71,24 +72,24 @@ def scenario_section(name: str, report: dict, classes: dict, diversity: dict, ho
     p, rate = report["perception"], report["frame_rate"]
     best = next(m for m in report["methods"] if m.startswith("best_of_"))
     rows = {**ROWS, best: f"Ours (best of {report['num_samples']})"}
-    lines = [f"### {name} ({report['sequences']} windows)", "",
-             "| method | M_perception vs Repeat | vs constant motion | " + " | ".join(
-                 f"seg / depth / flow +{h / rate:.1f} s" for h in horizons) + " |",
-             "|---|---:|---:|" + "---|" * len(horizons)]
+    header = ["method", "M_perception vs Repeat", "vs constant motion",
+              *(f"seg / depth / flow +{h / rate:.1f} s" for h in horizons)]
+    table = []
     for method, label in rows.items():
         s = p[method]
-        cells = [f"{_f(s['segmentation'][h - 1])} / {_f(s['depth'][h - 1])} / {_f(s['flow'][h - 1], '.2f')}"
-                 for h in horizons]
-        lines.append(f"| {label} | {_f(s['mean']['m_perception'], '+.1f')}% | "
-                     f"{_f(s['mean'].get('m_perception_vs_constant_motion', float('nan')), '+.1f')}% | "
-                     + " | ".join(cells) + " |")
-    lines += ["", "Per-class IoU, one sample / Repeat frame:", "",
-              "| class | " + " | ".join(f"+{h / rate:.1f} s" for h in horizons) + " |", "|---|" + "---:|" * len(horizons)]
+        table.append([label, f"{_f(s['mean']['m_perception'], '+.1f')}%",
+                      f"{_f(s['mean'].get('m_perception_vs_constant_motion', float('nan')), '+.1f')}%",
+                      *(f"{_f(s['segmentation'][h - 1])} / {_f(s['depth'][h - 1])} / {_f(s['flow'][h - 1], '.2f')}"
+                        for h in horizons)])
+    per_class = []
     for c, cls in enumerate(CLASSES):
         cells = [f"{_f(classes['sample'][h][c])} / {_f(classes['repeat_frame'][h][c])}" for h in horizons]
-        if all(cell == "– / –" for cell in cells):
-            continue
-        lines.append(f"| {cls} | " + " | ".join(cells) + " |")
+        if not all(cell == "– / –" for cell in cells):
+            per_class.append([cls, *cells])
+    lines = [f"### {name} ({report['sequences']} windows)", "",
+             markdown_table(header, table, "lrr" + "l" * len(horizons)),
+             "", "Per-class IoU, one sample / Repeat frame:", "",
+             markdown_table(["class", *(f"+{h / rate:.1f} s" for h in horizons)], per_class)]
     lines += ["", f"Samples differ on {diversity['sample_diversity']:.3f} of the future pixels (pairs of 4 samples); "
               f"present entropy {diversity.get('present_entropy', float('nan')):.2f} nats; DDM "
               f"(seg / depth / flow) {report['diversity']['mean']['segmentation']:.3f} / "

@@ -41,6 +41,7 @@ def _load(out: Path, name: str) -> dict:
     return payload["results"]
 
 
+@pytest.mark.slow
 def test_train_step_json(quick_results):
     r = _load(quick_results, "train_step")
     for field in ("flops_per_step", "train_step_sequences_per_s", "train_step_of_conv_peak",
@@ -50,6 +51,7 @@ def test_train_step_json(quick_results):
     assert {"median", "q25", "q75", "repeats"} <= set(r["timings"]["train_step"])
 
 
+@pytest.mark.slow
 def test_quartiles_stay_inside_the_samples(quick_results):
     # Regression: statistics.quantiles' default method extrapolated negative times from 2 repeats.
     for name in OURS:
@@ -67,6 +69,7 @@ def _walk(value):
         yield from _walk(child)
 
 
+@pytest.mark.slow
 def test_sampled_futures_json(quick_results):
     r = _load(quick_results, "sampled_futures")
     assert r["ks"] == [1, 4]
@@ -82,6 +85,7 @@ def test_sampled_futures_json(quick_results):
     assert "goal_met" in r
 
 
+@pytest.mark.slow
 def test_world_model_rollout_json(quick_results):
     r = _load(quick_results, "world_model_rollout")
     assert r["horizon"] == 3
@@ -95,6 +99,7 @@ def test_world_model_rollout_json(quick_results):
     assert r["parameters"]["dreamer_per_step_modules"] > 0
 
 
+@pytest.mark.slow
 def test_decision_latency_json(quick_results):
     r = _load(quick_results, "decision_latency")
     assert set(r["latency_s"]) == {"imitation", "planning_cem", "planning_cem_large", "env_step"}
@@ -103,6 +108,7 @@ def test_decision_latency_json(quick_results):
     assert r["planner"]["planner"] == "cem"
 
 
+@pytest.mark.slow
 def test_collection_speed_json(quick_results):
     r = _load(quick_results, "collection_speed")
     per = r["per_scenario"]["highway"]
@@ -112,6 +118,7 @@ def test_collection_speed_json(quick_results):
     assert "goal_met" in r
 
 
+@pytest.mark.slow
 def test_summary_json(quick_results):
     summary = json.loads((quick_results / "summary.json").read_text())
     assert summary["failed"] == []

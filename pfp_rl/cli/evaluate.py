@@ -23,7 +23,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--sequences", type=positive_int, default=64, help="held-out sequences to evaluate (default 64)")
     p.add_argument("--samples", type=positive_int, default=4, help="latent samples per sequence, N of best-of-N and DDM")
     p.add_argument("--batch-size", type=positive_int, default=8)
-    p.add_argument("--seed", type=int, default=1234, help="which windows are drawn")
+    p.add_argument("--seed", type=int, default=1234, help="which windows and latent samples are drawn (same seed, same report)")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
     add_threads_argument(p)
     p.set_defaults(func=run)

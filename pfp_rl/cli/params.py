@@ -9,6 +9,7 @@ import argparse
 
 from pfp_rl.config.parts import PRESETS
 from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.evaluation.markdown import markdown_table
 from pfp_rl.models.pfp_model import build_model, parameter_counts
 
 # Appendix A: "Dynamics and present/future distributions 0.8M, future prediction 3.5M, control 0.7M".
@@ -52,12 +53,10 @@ def params_table(preset: str) -> str:
     ours = {label: sum(counts.get(n, 0) for n in names) for label, (names, _) in PAPER_COUNTS.items()}
     total = sum(counts.values())
     unit = count_unit(total)
-    lines = [f"| part ({preset} preset) | pfp_rl | paper |", "|---|---:|---:|"]
-    for label, (_, paper) in PAPER_COUNTS.items():
-        lines.append(f"| {label} | {format_count(ours[label], unit)} | "
-                     f"{'-' if paper is None else format_count(paper, PAPER_UNIT)} |")
-    lines.append(f"| total | {format_count(total, unit)} | {format_count(PAPER_TOTAL, PAPER_UNIT)} |")
-    return "\n".join(lines)
+    rows = [[label, format_count(ours[label], unit), "-" if paper is None else format_count(paper, PAPER_UNIT)]
+            for label, (_, paper) in PAPER_COUNTS.items()]
+    rows.append(["total", format_count(total, unit), format_count(PAPER_TOTAL, PAPER_UNIT)])
+    return markdown_table([f"part ({preset} preset)", "pfp_rl", "paper"], rows)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,6 +24,7 @@ _EXPORTS: dict[str, str] = {
     "balancing_weights": "pfp_rl.data.sampling",
     "ReservedMemmapStorage": "pfp_rl.data.reserved_storage",
     "random_batch": "pfp_rl.data.synthetic",
+    "random_sampler": "pfp_rl.data.synthetic",
 }
 
 __all__ = sorted(_EXPORTS)

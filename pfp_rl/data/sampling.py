@@ -1,5 +1,6 @@
-"""Sequence sampling from an expert buffer: S consecutive frames of one episode per row, optionally
-balanced by steering and speed (paper, section 4.1).
+"""Sequence sampling from expert buffers: S consecutive frames of one episode per row, optionally
+balanced by steering and speed (paper, section 4.1). :class:`SequenceWindowSampler` is the torchrl
+``Sampler`` of one buffer; :class:`SequenceSampler` draws batches from one or several with it.
 
 Balancing: frames are split into equal-count bins by steering, then each steering bin into
 equal-count bins by speed; a frame's weight is the product of its two bins' widths, so the sampled
@@ -13,17 +14,20 @@ Examples:
     >>> buffer, manifest = load_expert_data("data/intersection")        # doctest: +SKIP
     >>> batch = SequenceSampler(buffer, sequence_length=15, batch_size=8,
     ...                         present_index=4, balanced=True, seed=0).sample()  # doctest: +SKIP
+    >>> SequenceSampler(["data/intersection", "data/roundabout"], sequence_length=15,
+    ...                 batch_size=8, present_index=4)()["pixels"].shape   # doctest: +SKIP
+    torch.Size([8, 15, 3, 64, 64])
     >>> batch.batch_size, batch["pixels"].shape                          # doctest: +SKIP
     (torch.Size([8]), torch.Size([8, 15, 3, 64, 64]))
 """
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from pfp_rl import keys
@@ -140,40 +144,93 @@ class SequenceWindowSampler(Sampler):
 
 
 class SequenceSampler:
-    """Batches of sequences from an expert buffer (or a dataset path).
+    """Batches ``[B]`` of windows ``[B, S, ...]``: S consecutive frames of one episode per row, drawn from
+    one or several expert datasets. The one window sampler of pfp_rl: training, evaluation, pre-training
+    and imitation all draw with it. Call it (or :meth:`sample`) for a batch.
+
+    Each row's dataset is drawn in proportion to its number of valid windows, then the window within it
+    by :class:`SequenceWindowSampler` (uniform, or balanced by steering and speed).
 
     Args:
-        buffer: a replay buffer from :func:`pfp_rl.data.dataset.load_expert_data`, or its path.
+        sources: a replay buffer from :func:`pfp_rl.data.dataset.load_expert_data`, a dataset folder,
+            a :class:`~pfp_rl.data.sources.Dataset`, or a list of them.
         sequence_length: S = T + N_f frames per row.
         batch_size: B rows per batch.
-        balanced: weight windows by the paper's steering / speed balancing.
         present_index: index of the present frame inside a window (T - 1), used for balancing.
-        seed: seeds the sampler's own generator (batches are reproducible).
+        balanced: weight windows by the paper's steering / speed balancing (section 4.1).
+        seed: seeds the sampler's own generator, so its batches are reproducible whatever else draws
+            random numbers; None draws from torch's global generator (training: a resumed run restores
+            it, and with it the batches).
 
-    Shapes: :meth:`sample` returns a TensorDict with batch size [B] whose entries are
-    [B, S, ...] (e.g. ``"pixels"`` [B, S, 3, H, W], ``"command"`` [B, S]).
+    Shapes: a batch is a TensorDict of batch size [B] whose entries are [B, S, ...] (e.g. ``"pixels"``
+    [B, S, 3, H, W], ``"command"`` [B, S]); ``"index"`` [B, S] holds each frame's row in its dataset's
+    storage, as torchrl's replay buffers write it.
     """
 
-    def __init__(self, buffer, *, sequence_length: int, batch_size: int, balanced: bool = True,
-                 present_index: int = 0, seed: int = 0, steering_bins: int = 10, speed_bins: int = 5) -> None:
-        if not isinstance(buffer, TensorDictReplayBuffer):
-            from pfp_rl.data.dataset import load_expert_data
-
-            buffer, _ = load_expert_data(buffer)
+    def __init__(self, sources, *, sequence_length: int, batch_size: int, present_index: int = 0,
+                 balanced: bool = True, seed: int | None = None, steering_bins: int = 10,
+                 speed_bins: int = 5) -> None:
         if not isinstance(batch_size, int) or batch_size < 1:
             raise ValueError(f"batch_size must be a positive int, got {batch_size!r}.")
+        self.storages, names = _storages(sources)
         self.sequence_length, self.batch_size = sequence_length, batch_size
-        self.sampler = SequenceWindowSampler(sequence_length, present_index=present_index, balanced=balanced,
-                                             steering_bins=steering_bins, speed_bins=speed_bins, seed=seed)
-        self.buffer = TensorDictReplayBuffer(storage=buffer.storage, sampler=self.sampler,
-                                             batch_size=batch_size * sequence_length)
+        self.samplers = [SequenceWindowSampler(sequence_length, present_index=present_index, balanced=balanced,
+                                               steering_bins=steering_bins, speed_bins=speed_bins)
+                         for _ in self.storages]
+        counts = []
+        for storage, sampler in zip(self.storages, self.samplers):
+            try:
+                counts.append(len(sampler.windows(storage)[0]))
+            except ValueError:  # no episode long enough in this one; another may have some
+                counts.append(0)
+        if sum(counts) == 0:
+            raise ValueError(
+                f"No episode in {names} has {sequence_length} consecutive frames; collect longer episodes "
+                "or use a config with fewer past/future frames."
+            )
+        self.weights = torch.tensor(counts, dtype=torch.float64)
+        self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
 
     def sample(self) -> TensorDictBase:
-        flat = self.buffer.sample()
-        out = flat.reshape(self.batch_size, self.sequence_length)
-        out.batch_size = torch.Size([self.batch_size])
-        return out
+        s, g = self.sequence_length, self.generator
+        which = torch.multinomial(self.weights, self.batch_size, replacement=True, generator=g)
+        parts = []
+        for d, (storage, sampler) in enumerate(zip(self.storages, self.samplers)):
+            n = int((which == d).sum())
+            if n == 0:
+                continue
+            sampler.generator.manual_seed(int(torch.randint(0, 2**62, (), generator=g)))
+            index, _ = sampler.sample(storage, n * s)
+            parts.append(storage.get(index).reshape(n, s).set("index", index.reshape(n, s)))
+        batch = torch.cat(parts) if len(parts) > 1 else parts[0]
+        batch.batch_size = torch.Size([self.batch_size])
+        return batch.clone()
+
+    __call__ = sample
 
     def __iter__(self):
         while True:
             yield self.sample()
+
+
+def _storages(sources) -> tuple[list, list[str]]:
+    """The torchrl storages of ``sources`` (see :class:`SequenceSampler`) and names for messages."""
+    if isinstance(sources, (str, os.PathLike)) or hasattr(sources, "storage"):
+        sources = [sources]
+    storages, names = [], []
+    for source in sources:
+        if isinstance(source, (str, os.PathLike)):
+            from pfp_rl.data.dataset import load_expert_data
+
+            source, _ = load_expert_data(source)
+        if not hasattr(source, "storage"):
+            raise TypeError(f"SequenceSampler reads replay buffers, dataset folders or Datasets; got "
+                            f"{type(source).__name__}.")
+        storages.append(source.storage)
+        names.append(str(getattr(source, "path", type(source).__name__)))
+    if not storages:
+        raise ValueError("No dataset given; pass at least one folder written by `pfp-rl collect`.")
+    return storages, names
+
+
+__all__ = ["SequenceSampler", "SequenceWindowSampler", "balancing_weights"]

@@ -1,14 +1,11 @@
-"""Batch sources over one or more expert datasets, checked against a model config.
+"""Expert datasets opened for a model config: :func:`open_datasets` loads the folders written by
+:func:`pfp_rl.data.dataset.collect_expert_data` (one scenario per folder) and checks resolution, label
+classes, commands and episode length against the config; training draws from them with
+:class:`~pfp_rl.data.sampling.SequenceSampler`, and :func:`fixed_batches` draws a reproducible held-out
+set for evaluation.
 
-Training and evaluation read datasets written by :func:`pfp_rl.data.dataset.collect_expert_data` (one
-scenario per folder). :func:`open_datasets` loads them and checks resolution, label classes,
-commands and episode length against the config. :class:`MixedSequenceSource` draws
-``[B]`` batches of ``S = T + N_f``-frame windows from all of them (each row from one dataset, chosen
-in proportion to its number of windows, then the window by the paper's steering/speed balancing),
-and :func:`fixed_batches` draws a reproducible held-out set for evaluation.
-
-Every draw reseeds the window samplers from torch's global RNG, which the trainer reseeds per
-step: batches depend only on ``(seed, rank, step)``, so a resumed run sees the same data.
+Training's sampler draws from torch's global RNG, which the trainer reseeds per step: batches depend
+only on ``(seed, rank, step)``, so a resumed run sees the same data.
 """
 from __future__ import annotations
 
@@ -21,9 +18,9 @@ import torch
 from tensordict import TensorDictBase
 
 from pfp_rl.config.pfp_config import PFPConfig
-from pfp_rl.data.sampling import SequenceWindowSampler
+from pfp_rl.data.sampling import SequenceSampler
 
-__all__ = ["Dataset", "open_datasets", "check_dataset", "MixedSequenceSource", "fixed_batches"]
+__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches"]
 
 Paths = str | os.PathLike | Sequence[str | os.PathLike]
 
@@ -98,59 +95,13 @@ def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | Non
     return datasets
 
 
-class MixedSequenceSource:
-    """Draws batches ``[B]`` of windows ``[B, S, ...]`` from several datasets; call it for a batch.
-
-    Args:
-        datasets: from :func:`open_datasets`.
-        sequence_length: S.
-        batch_size: B.
-        present_index: T - 1, whose steering and speed decide the balancing weight.
-        balanced: the paper's steering / speed balancing (section 4.1).
-    """
-
-    def __init__(self, datasets: list[Dataset], *, sequence_length: int, batch_size: int, present_index: int,
-                 balanced: bool = True) -> None:
-        self.datasets = datasets
-        self.sequence_length, self.batch_size = sequence_length, batch_size
-        self.samplers = [SequenceWindowSampler(sequence_length, present_index=present_index, balanced=balanced)
-                         for _ in datasets]
-        counts = []
-        for dataset, sampler in zip(datasets, self.samplers):
-            try:
-                counts.append(len(sampler.windows(dataset.storage)[0]))
-            except ValueError:  # no episode long enough in this one; another may have some
-                counts.append(0)
-        if sum(counts) == 0:
-            raise ValueError(
-                f"No episode in {[str(d.path) for d in datasets]} has {sequence_length} consecutive frames; "
-                f"collect longer episodes or use a config with fewer past/future frames."
-            )
-        self.weights = torch.tensor(counts, dtype=torch.float64)
-
-    def __call__(self) -> TensorDictBase:
-        s = self.sequence_length
-        which = torch.multinomial(self.weights, self.batch_size, replacement=True)
-        parts = []
-        for d, (dataset, sampler) in enumerate(zip(self.datasets, self.samplers)):
-            n = int((which == d).sum())
-            if n == 0:
-                continue
-            sampler.generator.manual_seed(int(torch.randint(0, 2**62, ())))
-            index, _ = sampler.sample(dataset.storage, n * s)
-            parts.append(dataset.storage.get(index).reshape(n, s))
-        batch = torch.cat(parts) if len(parts) > 1 else parts[0]
-        batch.batch_size = torch.Size([self.batch_size])
-        return batch.clone()
-
-
 def fixed_batches(paths: Paths | list[Dataset], config: PFPConfig, *, sequences: int, batch_size: int,
                   seed: int = 1234, balanced: bool = False) -> list[TensorDictBase]:
     """A reproducible list of ``ceil(sequences / batch_size)`` evaluation batches (uniform windows)."""
     datasets = paths if isinstance(paths, list) and paths and isinstance(paths[0], Dataset) else \
         open_datasets(paths, config)  # type: ignore[arg-type]
-    source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length, batch_size=batch_size,
-                                 present_index=config.data.present_index, balanced=balanced)
+    source = SequenceSampler(datasets, sequence_length=config.data.sequence_length, batch_size=batch_size,
+                             present_index=config.data.present_index, balanced=balanced)
     state = torch.get_rng_state()
     torch.manual_seed(seed)
     try:

@@ -4,6 +4,8 @@ They carry no driving signal: train on data from :mod:`pfp_rl.data.dataset`.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDict
 
@@ -44,3 +46,21 @@ def random_batch(
         batch_size=lead,
     )
     return td.to(device) if device is not None else td
+
+
+def random_sampler(config: PFPConfig) -> Callable[[], TensorDict]:
+    """A training sampler of :func:`random_batch` batches of ``config.train.batch_size``, each seeded from
+    torch's global RNG as the real sampler's windows are, so a resumed run sees the same batches.
+
+    Examples:
+        >>> sample = random_sampler(PFPConfig.preset("debug"))
+        >>> sample()["pixels"].shape
+        torch.Size([2, 7, 3, 32, 32])
+    """
+    def sample() -> TensorDict:
+        return random_batch(config, config.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
+
+    return sample
+
+
+__all__ = ["random_batch", "random_sampler"]

@@ -38,6 +38,7 @@ from pfp_rl.envs.highway import make_highway_env
 from pfp_rl.envs.scene_reward import SceneReward
 from pfp_rl.envs.world_model import PFPWorldModelEnv
 from pfp_rl.evaluation import video
+from pfp_rl.evaluation.markdown import markdown_table
 from pfp_rl.evaluation.palette import PALETTE, colour_classes
 from pfp_rl.models.pfp_model import PFPModel
 from pfp_rl.policies.history import with_init_tracker
@@ -281,16 +282,15 @@ def summarize(results: list[EpisodeResult]) -> dict[str, float]:
 
 def format_table(results: list[EpisodeResult]) -> str:
     """A Markdown table, one row per episode and a mean row."""
-    head = "| policy | scenario | episode | steps | collision | speed m/s | distance m | on road | completion | ms/decision |"
-    rows = [head, "|" + "---|" * 10]
-    for r in results:
-        rows.append(f"| {r.policy} | {r.scenario} | {r.episode} | {r.steps} | {int(r.collision)} | {r.mean_speed:.2f} | "
-                    f"{r.distance:.1f} | {r.on_road:.2f} | {r.completion:.2f} | {r.decision_ms:.1f} |")
+    header = ["policy", "scenario", "episode", "steps", "collision", "speed m/s", "distance m", "on road", "completion",
+              "ms/decision"]
+    rows = [[r.policy, r.scenario, r.episode, r.steps, int(r.collision), f"{r.mean_speed:.2f}", f"{r.distance:.1f}",
+             f"{r.on_road:.2f}", f"{r.completion:.2f}", f"{r.decision_ms:.1f}"] for r in results]
     s = summarize(results)
     if s:
-        rows.append(f"| **mean** | | {s['episodes']} ep | | {s['collision_rate']:.2f} | {s['mean_speed']:.2f} | "
-                    f"{s['distance']:.1f} | {s['on_road']:.2f} | {s['completion']:.2f} | {s['decision_ms']:.1f} |")
-    return "\n".join(rows)
+        rows.append(["**mean**", "", f"{s['episodes']} ep", "", f"{s['collision_rate']:.2f}", f"{s['mean_speed']:.2f}",
+                     f"{s['distance']:.1f}", f"{s['on_road']:.2f}", f"{s['completion']:.2f}", f"{s['decision_ms']:.1f}"])
+    return markdown_table(header, rows, align="l" * 10)
 
 
 def write_results(results: list[EpisodeResult], path: str | Path) -> Path:

@@ -34,6 +34,7 @@ from tensordict.nn import InteractionType, set_interaction_type
 from pfp_rl import keys
 from pfp_rl.config.parts import DataConfig
 from pfp_rl.evaluation.baselines import BASELINE_LABELS, BASELINES, repeat_frame
+from pfp_rl.evaluation.markdown import markdown_table
 from pfp_rl.evaluation.metrics import (
     PER_IMAGE_DISTANCES,
     PERCEPTION_TASKS,
@@ -46,6 +47,7 @@ from pfp_rl.evaluation.metrics import (
     silog_per_image,
 )
 from pfp_rl.models.pfp_model import PFPModel
+from pfp_rl.objectives.terms import extrapolate_control
 
 __all__ = ["evaluate", "evaluate_checkpoint", "repeat_frame", "write_report", "format_markdown"]
 
@@ -159,12 +161,10 @@ def evaluate(
 
         if keys.PRESENT_SCALE in sampled.keys(include_nested=True):
             entropies.append(differential_entropy(sampled.get(keys.PRESENT_SCALE)[0]).cpu())
-        steps = torch.arange(n_c, device=device, dtype=torch.float32)
         out = {name: sampled.get((keys.CONTROL, name))[0].cpu() for name in
                ("speed", "acceleration", "steering", "steering_rate")}
-        steps = steps.cpu()[None, :]
-        ctrl_pred.append(torch.stack([out["speed"] + steps * out["acceleration"],
-                                      out["steering"] + steps * out["steering_rate"]], -1))  # [B, N_c, 2]
+        ctrl_pred.append(torch.cat([extrapolate_control(out["speed"], out["acceleration"], n_c),
+                                    extrapolate_control(out["steering"], out["steering_rate"], n_c)], -1))  # [B, N_c, 2]
         window = slice(t, t + n_c)
         ctrl_true.append(torch.cat([batch.get(keys.SPEED)[:, window], batch.get(keys.STEERING)[:, window]], -1).cpu())
         ctrl_steer.append(batch.get(keys.STEERING)[:, t, 0].cpu())
@@ -211,14 +211,21 @@ def evaluate_checkpoint(
     device: str | torch.device | None = None,
     seed: int = 1234,
 ) -> dict:
-    """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`."""
+    """Load a checkpoint, draw ``sequences`` fixed windows from the dataset folder(s) and :func:`evaluate`.
+
+    ``seed`` picks the windows and the latent samples, so the same call gives the same report (torch's
+    global RNG is left as it was).
+    """
     from pfp_rl.data.sources import fixed_batches
     from pfp_rl.training.checkpoint import load_model
 
-    model = load_model(checkpoint, device=device)
-    batches = fixed_batches(data if isinstance(data, list) else [data], model.config, sequences=sequences,
-                            batch_size=batch_size, seed=seed)
-    report = evaluate(model, batches, num_samples=num_samples, device=device)
+    cuda = [torch.device(device)] if device is not None and torch.device(device).type == "cuda" else []
+    with torch.random.fork_rng(devices=cuda):  # building the model draws its initial weights, too
+        model = load_model(checkpoint, device=device)
+        batches = fixed_batches(data if isinstance(data, list) else [data], model.config, sequences=sequences,
+                                batch_size=batch_size, seed=seed)
+        torch.manual_seed(seed)
+        report = evaluate(model, batches, num_samples=num_samples, device=device)
     report["checkpoint"] = str(checkpoint)
     report["data"] = [str(d) for d in (data if isinstance(data, list) else [data])]
     return report
@@ -299,43 +306,33 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
         "",
         "## Table 1: future prediction (mean over the future frames)",
         "",
-        "| Method | M_perception (↑) | M_perception vs constant motion (↑) | Depth SILog (↓) | Flow EPE px (↓) "
-        "| Seg. mIoU (↑) |",
-        "|---|---:|---:|---:|---:|---:|",
     ]
-    perception = report["perception"]
-    for name in report["methods"]:
-        m = perception[name]["mean"]
-        lines.append(f"| {_method_label(name)} | {_pct(m['m_perception'])} | "
-                     f"{_pct(m.get('m_perception_vs_constant_motion'))} | {_fmt(m['depth'])} | "
-                     f"{_fmt(m['flow'])} | {_fmt(m['segmentation'])} |")
+    perception, table1 = report["perception"], ["M_perception (↑)", "M_perception vs constant motion (↑)",
+                                                 "Depth SILog (↓)", "Flow EPE px (↓)", "Seg. mIoU (↑)"]
+
+    def table1_cells(p: dict, j: int | None) -> list[str]:  # j: a horizon, None: the mean over them
+        m = p["mean"] if j is None else {k: v[j] if isinstance(v, list) else v for k, v in p.items() if k != "mean"}
+        return [_pct(m["m_perception"]), _pct(m.get("m_perception_vs_constant_motion")), _fmt(m["depth"]),
+                _fmt(m["flow"]), _fmt(m["segmentation"])]
+
+    lines.append(markdown_table(["Method", *table1], [[_method_label(n), *table1_cells(perception[n], None)]
+                                                      for n in report["methods"]]))
     div = report["diversity"]
+    rows = [["mean", _fmt(div["mean"]["depth"]), _fmt(div["mean"]["flow"]), _fmt(div["mean"]["segmentation"])]]
+    if per_horizon:
+        rows += [[f"{h} ({h / rate:.1f} s)", _fmt(div["depth"][j]), _fmt(div["flow"][j]), _fmt(div["segmentation"][j])]
+                 for j, h in enumerate(report["horizons"])]
     lines += ["", f"## Table 2: diversity distance metric (↓), {report['num_samples']} samples", "",
-              "| Horizon | Depth | Flow | Seg. |", "|---|---:|---:|---:|",
-              f"| mean | {_fmt(div['mean']['depth'])} | {_fmt(div['mean']['flow'])} | "
-              f"{_fmt(div['mean']['segmentation'])} |"]
-    if per_horizon:
-        for j, h in enumerate(report["horizons"]):
-            lines.append(f"| {h} ({h / rate:.1f} s) | {_fmt(div['depth'][j])} | {_fmt(div['flow'][j])} | "
-                         f"{_fmt(div['segmentation'][j])} |")
+              markdown_table(["Horizon", "Depth", "Flow", "Seg."], rows)]
     control = report["control"]
+    rows = [["present" if i == 0 else f"+{i} ({i / rate:.1f} s, extrapolated)", _fmt(steer), _fmt(speed)]
+            for i, (steer, speed) in enumerate(zip(control["steering"], control["speed"]))]
     lines += ["", "## Table 4: control, MAE balanced by steering bins (↓)", "",
-              "| Step | Steering (rad) | Speed (m/s) |", "|---|---:|---:|"]
-    for i, (steer, speed) in enumerate(zip(control["steering"], control["speed"])):
-        step = "present" if i == 0 else f"+{i} ({i / rate:.1f} s, extrapolated)"
-        lines.append(f"| {step} | {_fmt(steer)} | {_fmt(speed)} |")
+              markdown_table(["Step", "Steering (rad)", "Speed (m/s)"], rows)]
     if per_horizon:
-        lines += ["", "## Table 1 per horizon", "",
-                  "| Horizon | Method | M_perception (↑) | M_perception vs constant motion (↑) | Depth SILog (↓) "
-                  "| Flow EPE px (↓) | Seg. mIoU (↑) |",
-                  "|---|---|---:|---:|---:|---:|---:|"]
-        for j, h in enumerate(report["horizons"]):
-            for name in report["methods"]:
-                p = perception[name]
-                vs_motion = p.get("m_perception_vs_constant_motion")
-                lines.append(f"| {h} ({h / rate:.1f} s) | {_method_label(name)} | {_pct(p['m_perception'][j])} | "
-                             f"{_pct(vs_motion[j] if vs_motion else None)} | {_fmt(p['depth'][j])} | "
-                             f"{_fmt(p['flow'][j])} | {_fmt(p['segmentation'][j])} |")
+        rows = [[f"{h} ({h / rate:.1f} s)", _method_label(n), *table1_cells(perception[n], j)]
+                for j, h in enumerate(report["horizons"]) for n in report["methods"]]
+        lines += ["", "## Table 1 per horizon", "", markdown_table(["Horizon", "Method", *table1], rows, "ll" + "r" * 5)]
     return "\n".join(lines) + "\n"
 
 

@@ -8,7 +8,7 @@ The names below are imported on first use.
 Examples:
     >>> from pfp_rl.models import build_model
     >>> model = build_model("debug")
-    >>> model.io.image_size, model.io.past_frames
+    >>> model.io.data.image_size, model.io.data.past_frames
     ((32, 32), 3)
 """
 from __future__ import annotations

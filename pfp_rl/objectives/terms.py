@@ -99,6 +99,21 @@ def discounted_sum(per_step: Tensor, gamma: float) -> Tensor:
     return (per_step * weights).sum(-1)
 
 
+def extrapolate_control(value: Tensor, rate: Tensor, steps: int) -> Tensor:
+    """The control head's linear extrapolation ``value + i * rate`` for ``i < steps`` (``i = 0``: the
+    present frame), what the control loss trains and the evaluation scores.
+
+    Shapes:
+        value, rate [*, 1] -> [*, steps, 1]
+
+    Examples:
+        >>> extrapolate_control(torch.tensor([[5.0]]), torch.tensor([[0.5]]), 3).squeeze(-1)
+        tensor([[5.0000, 5.5000, 6.0000]])
+    """
+    i = torch.arange(steps, device=value.device, dtype=value.dtype)[:, None]
+    return value.unsqueeze(-2) + i * rate.unsqueeze(-2)
+
+
 def control_loss(
     speed_hat: Tensor,
     accel_hat: Tensor,
@@ -123,9 +138,9 @@ def control_loss(
         speed_hat, accel_hat, steer_hat, steer_rate_hat [*, 1];
         speed_target, steer_target [*, N_c, 1] -> [*]
     """
-    steps = torch.arange(speed_target.shape[-2], device=speed_target.device, dtype=speed_target.dtype)[:, None]
-    speed_error = speed_target - (speed_hat.unsqueeze(-2) + steps * accel_hat.unsqueeze(-2))
-    steer_error = steer_target - (steer_hat.unsqueeze(-2) + steps * steer_rate_hat.unsqueeze(-2))
+    n_c = speed_target.shape[-2]
+    speed_error = speed_target - extrapolate_control(speed_hat, accel_hat, n_c)
+    steer_error = steer_target - extrapolate_control(steer_hat, steer_rate_hat, n_c)
     squared = (speed_error / speed_scale).square() + (steer_error / steering_scale).square()
     return discounted_sum(squared.squeeze(-1), gamma)
 

@@ -15,6 +15,7 @@ Examples:
     >>> from torchrl.envs import InitTracker, TransformedEnv
     >>> from pfp_rl.envs import make_highway_env
     >>> from pfp_rl.models import build_model
+    >>> from pfp_rl.policies import ImitationPolicy
     >>> env = TransformedEnv(make_highway_env("highway", image_size=(32, 32)), InitTracker())
     >>> policy = ImitationPolicy.for_env(build_model("debug"), env)
     >>> env.rollout(3, policy)["action"].shape

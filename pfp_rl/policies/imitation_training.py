@@ -6,7 +6,7 @@ can be trained on its own on more expert data (DAgger's take-overs, :mod:`pfp_rl
 changing a single prediction of the world model: :func:`fit_control_head` updates only
 ``model.parts["control"]``, with torchrl's :class:`~pfp_rl.objectives.ConditionalImitationLoss` on
 :meth:`~pfp_rl.models.PFPModel.control_actor` and windows of T + N_c - 1 frames (all the control
-loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.data.sources.MixedSequenceSource`).
+loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.data.sampling.SequenceSampler`).
 
 Examples:
     >>> from pfp_rl.training.checkpoint import load_model   # doctest: +SKIP
@@ -23,7 +23,8 @@ from tensordict.nn import TensorDictModule, TensorDictSequential
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
-from pfp_rl.data.sources import MixedSequenceSource, Paths, open_datasets
+from pfp_rl.data.sampling import SequenceSampler
+from pfp_rl.data.sources import Paths, open_datasets
 from pfp_rl.models.pfp_model import PFPModel
 from pfp_rl.objectives.imitation_loss import ConditionalImitationLoss
 
@@ -108,12 +109,12 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
     cfg = model.config
     length = control_windows(model)
     batch_size = batch_size or cfg.train.batch_size
-    source = MixedSequenceSource(open_datasets(data, cfg, sequence_length=length), sequence_length=length,
-                                 batch_size=batch_size, present_index=model.io.data.present_index)
+    source = SequenceSampler(open_datasets(data, cfg, sequence_length=length), sequence_length=length,
+                             batch_size=batch_size, present_index=model.io.data.present_index)
     heldout = []
     if eval_data is not None:
-        held = MixedSequenceSource(open_datasets(eval_data, cfg, sequence_length=length), sequence_length=length,
-                                   batch_size=batch_size, present_index=model.io.data.present_index, balanced=False)
+        held = SequenceSampler(open_datasets(eval_data, cfg, sequence_length=length), sequence_length=length,
+                               batch_size=batch_size, present_index=model.io.data.present_index, balanced=False)
         state = torch.get_rng_state()
         torch.manual_seed(1234)
         heldout = [held() for _ in range(math.ceil(eval_sequences / batch_size))]

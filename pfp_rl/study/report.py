@@ -7,19 +7,12 @@ from __future__ import annotations
 
 from typing import Any
 
+from pfp_rl.evaluation.markdown import markdown_table
 from pfp_rl.study.settings import AMBIGUOUS_SCENARIOS, STUDY_SCENARIOS
 from pfp_rl.study.tables import build_tables, format_number, format_percent
 from pfp_rl.study.variants import study_variants
 
 __all__ = ["render_report"]
-
-
-def _md(header: list[str], rows: list[list[str]], align: str | None = None) -> str:
-    align = align or "l" + "r" * (len(header) - 1)
-    marks = ["---:" if a == "r" else "---" for a in align]
-    lines = ["| " + " | ".join(header) + " |", "| " + " | ".join(marks) + " |"]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return "\n".join(lines)
 
 
 def _group(row: dict) -> str:
@@ -74,7 +67,7 @@ def _how(results: dict[str, Any], *, partial: bool) -> list[str]:
     return lines + [""]
 
 
-def _table1_md(tables: dict) -> str:
+def _table1markdown_table(tables: dict) -> str:
     header = ["", "Temporal model", "M_perc. ↑", "paper", "M_perc. vs const. motion ↑", "Depth SILog ↓", "paper",
               "Flow EPE ↓", "paper", "Seg. IoU ↑", "paper"]
     rows = []
@@ -84,10 +77,10 @@ def _table1_md(tables: dict) -> str:
                      format_percent(r.get("m_perception_vs_constant_motion")), format_number(r["depth"]),
                      format_number(p.get("depth")), format_number(r["flow"]), format_number(p.get("flow")),
                      format_number(r["segmentation"]), format_number(p.get("segmentation"))])
-    return _md(header, rows, "ll" + "r" * 9)
+    return markdown_table(header, rows, "ll" + "r" * 9)
 
 
-def _per_step_md(tables: dict, metric: str) -> str:
+def _per_stepmarkdown_table(tables: dict, metric: str) -> str:
     finished = [r for r in tables["table1"] if r["per_step"]]
     if not finished:
         return "(no finished variant)"
@@ -95,7 +88,7 @@ def _per_step_md(tables: dict, metric: str) -> str:
     fmt = format_percent if metric.startswith("m_perception") else format_number
     # a study evaluated before a metric existed has None there: a row of dashes
     rows = [[_group(r), r["label"], *(fmt(v) for v in (r["per_step"].get(metric) or [None] * n_f))] for r in finished]
-    return _md(["", "Temporal model", *(f"i={i}" for i in range(1, n_f + 1))], rows, "ll" + "r" * n_f)
+    return markdown_table(["", "Temporal model", *(f"i={i}" for i in range(1, n_f + 1))], rows, "ll" + "r" * n_f)
 
 
 def _relative(path: str, base: str | None) -> str:
@@ -125,19 +118,19 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "(`pfp_rl.evaluation.baselines`, docs/BASELINES.md); the ego-centred scene scrolls, so it is a far stronger "
             "baseline, and every row's M_perception against it is shown too. The true-flow warp uses the future "
             "flow labels: an oracle bounding any model that warps the present, not a competitor. Probabilistic rows use one latent sample from the present distribution "
-            "(the paper's inference); mean-latent and best-of-N are below.", "", _table1_md(tables), ""]
+            "(the paper's inference); mean-latent and best-of-N are below.", "", _table1markdown_table(tables), ""]
     for metric, title in (("m_perception", "M_perception"),
                           ("m_perception_vs_constant_motion", "M_perception vs constant motion"),
                           ("segmentation", "Segmentation IoU ↑"),
                           ("depth", "Depth SILog ↓"), ("flow", "Flow EPE ↓")):
-        out += [f"<details><summary>Table 1 per future step: {title}</summary>", "", _per_step_md(tables, metric),
+        out += [f"<details><summary>Table 1 per future step: {title}</summary>", "", _per_stepmarkdown_table(tables, metric),
                 "", "</details>", ""]
     rows = [[r["label"], format_percent(r.get("sample")), format_percent(r.get("mean_latent")), format_percent(r.get("best_of_n"))]
             for r in tables["table1_sampling"]]
     n = next((r["num_samples"] for r in tables["table1_sampling"] if "num_samples" in r), "N")
     out += ["Probabilistic models, M_perception by how the latent is chosen: one sample, the present mean, and the "
             f"best of {n} samples per window (an oracle: it shows whether some sample covers the true future).", "",
-            _md(["Temporal model (prob.)", "sample", "mean latent", f"best of {n}"], rows), ""]
+            markdown_table(["Temporal model (prob.)", "sample", "mean latent", f"best of {n}"], rows), ""]
 
     rows = [[r["label"], format_number(r["depth"]), format_number(r["paper"]["depth"]), format_number(r["flow"]), format_number(r["paper"]["flow"]),
              format_number(r["segmentation"]), format_number(r["paper"]["segmentation"])] for r in tables["table2"]]
@@ -145,7 +138,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             f"DDM = min_s d(Y, S_s) - E[d(S, S')] over {n} samples of the present distribution, per future frame, "
             "averaged; d = SILog, EPE, 1 - IoU. A collapsed present distribution (all samples equal) gives "
             "DDM = the single sample's error.", "",
-            _md(["Temporal model (prob.)", "Depth", "paper", "Flow", "paper", "Seg.", "paper"], rows), ""]
+            markdown_table(["Temporal model (prob.)", "Depth", "paper", "Flow", "paper", "Seg.", "paper"], rows), ""]
 
     rows = [[_group(r), r["label"], format_percent(r["m_perception"]), format_percent(r["paper"]["m_perception"]),
              format_number(r["steering"], ".4f"), format_number(r["paper"]["steering"]), format_number(r["speed"], ".4f"),
@@ -155,7 +148,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "bins. Ours: steering in rad (front-wheel angle), speed in m/s; the paper does not state its units. "
             "The paper gives no M_perception for Static and Ours w/o future prediction (the latter predicts no "
             "future).",
-            "", _md(["", "Temporal model", "M_perc.", "paper", "Steering ↓", "paper", "Speed ↓", "paper"], rows,
+            "", markdown_table(["", "Temporal model", "M_perc.", "paper", "Steering ↓", "paper", "Speed ↓", "paper"], rows,
                     "ll" + "r" * 6), ""]
 
     steps = tables["ablations"][0]["steps"]
@@ -165,7 +158,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             f"Probabilistic Temporal Blocks without some of the 3D convolutions or the global context. Future "
             f"segmentation IoU at i = {steps[0]} and i = {steps[1]} (at 5 Hz: {steps[0] / 5:.1f} s and "
             f"{steps[1] / 5:.1f} s; the paper's are on Cityscapes at 17 Hz: 0.29 s and 0.59 s).", "",
-            _md(["Temporal Block variant", f"IoU i={steps[0]}", "paper i=5", f"IoU i={steps[1]}", "paper i=10",
+            markdown_table(["Temporal Block variant", f"IoU i={steps[0]}", "paper i=5", f"IoU i={steps[1]}", "paper i=10",
                  "M_perc."], rows), ""]
 
     out += ["## Closed-loop driving", ""]
@@ -176,7 +169,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
         out += ["The expert (IDM/MOBIL), the best imitation policy (lowest balanced control MAE in Table 4) and the "
                 "CEM planner over the action-conditioned world model, on held-out seeds. The paper reports no "
                 "closed-loop numbers.", "",
-                _md(["policy", "model", "scenario", "episodes", "collision rate", "speed m/s", "distance m", "on road",
+                markdown_table(["policy", "model", "scenario", "episodes", "collision rate", "speed m/s", "distance m", "on road",
                      "completion", "ms/decision"], rows, "lll" + "r" * 7), ""]
     else:
         out += ["Not run yet (it runs once every variant has finished).", ""]
@@ -192,7 +185,7 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                  format_number(r["auroc"]["ambiguous_vs_straight_highway"]),
                  *(format_number(r["auroc"][f"{s}_vs_straight_highway"]) for s in AMBIGUOUS_SCENARIOS)]
                 for r in tables["entropy"]]
-        out += [_md(["Model", "H intersection", "H roundabout", "H highway", "H straight highway", "AUROC all",
+        out += [markdown_table(["Model", "H intersection", "H roundabout", "H highway", "H straight highway", "AUROC all",
                      "AUROC intersection", "AUROC roundabout"], rows), ""]
     else:
         out += ["(no probabilistic variant finished)", ""]
@@ -207,14 +200,14 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                  format_number(r["train_future_sigma"], ".3f"),
                  format_number(r["present_entropy"], ".2f"), format_number(r["sample_diversity"], ".4f"), format_number(r["loss_kl"], ".4f"),
                  format_number(r["ddm_segmentation"])] for r in tables["latent_collapse"]]
-        out += [_md(["Model", "present sigma", "future sigma (train)", "present entropy", "sample diversity",
+        out += [markdown_table(["Model", "present sigma", "future sigma (train)", "present entropy", "sample diversity",
                      "KL loss (x lambda_p)", "DDM seg."], rows), ""]
     else:
         out += ["(no probabilistic variant finished)", ""]
 
     out += ["## The paper's claims, checked here", ""]
     verdict = {True: "yes", False: "**no**", None: "n/a (not finished)"}
-    out += [_md(["Claim", "Holds here?", "Evidence"], [[c["claim"], verdict[c["holds"]], c["evidence"]]
+    out += [markdown_table(["Claim", "Holds here?", "Evidence"], [[c["claim"], verdict[c["holds"]], c["evidence"]]
                                                        for c in tables["claims"]], "lll"), ""]
 
     figures = meta.get("figures") or []

@@ -5,7 +5,7 @@
 1. collects an expert training set and a held-out test set on disjoint seeds, one dataset per
    scenario of ``STUDY_SCENARIOS`` (intersection, roundabout, highway; :mod:`pfp_rl.data.dataset`);
 2. trains each :class:`Variant` of :func:`study_variants` (:func:`pfp_rl.training.loop.train`) on the mixed
-   training sets (:class:`pfp_rl.data.sources.MixedSequenceSource`);
+   training sets (:class:`pfp_rl.data.sampling.SequenceSampler`);
 3. evaluates it on fixed test windows (:func:`pfp_rl.evaluation.evaluate.evaluate`: Tables 1, 2, 4) and records
    the present distribution's entropy per test window with its scenario, for the AUROC of section 5.2;
 4. drives the best imitation policy and the planner closed-loop next to the expert
@@ -145,7 +145,8 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     each variant then starts from it (:func:`pfp_rl.training.checkpoint.load_perception`). Resumable: an
     existing file is reused.
     """
-    from pfp_rl.data.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.data.sampling import SequenceSampler
+    from pfp_rl.data.sources import open_datasets
     from pfp_rl.models.pfp_model import build_model
     from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, save_perception
     from pfp_rl.training.pretrain import pretrain_perception
@@ -157,8 +158,8 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
     torch.manual_seed(config.train.seed)
     model = build_model(config)
     datasets = open_datasets([data_root / "train" / s for s in STUDY_SCENARIOS], config)
-    source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length,
-                                 batch_size=config.train.batch_size, present_index=config.data.present_index)
+    source = SequenceSampler(datasets, sequence_length=config.data.sequence_length,
+                             batch_size=config.train.batch_size, present_index=config.data.present_index)
     pretrain_perception(model, source, steps=config.train.pretrain_steps, lr=config.train.lr,
                         grad_clip=config.train.grad_clip)
     return save_perception(path, model, pretrain_steps=config.train.pretrain_steps)
@@ -167,7 +168,8 @@ def shared_perception(settings: StudySettings, *, data_root: Path, out: Path) ->
 def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, run_dir: Path,
                 batches: dict[str, list], time_budget_s: float | None) -> dict | None:
     """Train (or resume) and evaluate one variant; its ``done.json`` payload, or None if cut short."""
-    from pfp_rl.data.sources import MixedSequenceSource, open_datasets
+    from pfp_rl.data.sampling import SequenceSampler
+    from pfp_rl.data.sources import open_datasets
     from pfp_rl.evaluation.evaluate import evaluate
     from pfp_rl.models.pfp_model import parameter_counts
     from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, load_model
@@ -180,8 +182,8 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
     summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
     if summary is None or summary.get("stopped") != "steps" or summary.get("step", 0) < config.train.steps:
         datasets = open_datasets([data_root / "train" / s for s in STUDY_SCENARIOS], config)
-        source = MixedSequenceSource(datasets, sequence_length=config.data.sequence_length,
-                                     batch_size=config.train.batch_size, present_index=config.data.present_index)
+        source = SequenceSampler(datasets, sequence_length=config.data.sequence_length,
+                                 batch_size=config.train.batch_size, present_index=config.data.present_index)
         # A small fixed held-out batch for train's periodic losses and latent-collapse alarms.
         held_out = [torch.cat([batches[scenario][0][:4] for scenario in STUDY_SCENARIOS])]
         perception = data_root.parent / "perception" / PERCEPTION_CHECKPOINT

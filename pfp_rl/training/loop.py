@@ -233,15 +233,16 @@ def train(
 
 def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_batches, eval_sequences: int):
     """The training batch source and the fixed evaluation batches."""
-    from pfp_rl.data.sources import MixedSequenceSource, fixed_batches, open_datasets
+    from pfp_rl.data.sampling import SequenceSampler
+    from pfp_rl.data.sources import fixed_batches, open_datasets
 
     d, tc = config.data, config.train
     if sample is None:
         if data is None:
             raise ValueError("train() needs data: pass data=PATH (one or more `pfp-rl collect` folders) or sample=...")
         datasets = open_datasets(data, config)  # each rank opens its own reader on the memmap storage
-        sample = MixedSequenceSource(datasets, sequence_length=d.sequence_length, batch_size=tc.batch_size,
-                                     present_index=d.present_index, balanced=True)
+        sample = SequenceSampler(datasets, sequence_length=d.sequence_length, batch_size=tc.batch_size,
+                                 present_index=d.present_index, balanced=True)
         if eval_batches is None and eval_data is None:
             if info.is_main:
                 print("pfp_rl.train: no --eval-data given; evaluating on fixed batches of the training data.")

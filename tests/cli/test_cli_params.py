@@ -6,7 +6,7 @@ from pathlib import Path
 from pfp_rl.cli import main
 from pfp_rl.cli.params import count_unit, format_count, params_table
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+README = Path(__file__).resolve().parents[2] / "README.md"
 
 
 def test_counts_take_the_unit_of_the_table_total():

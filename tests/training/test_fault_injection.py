@@ -6,6 +6,7 @@ with the same weights as a run that was never killed.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import random
@@ -24,12 +25,12 @@ import pfp_rl.data.dataset as data
 from pfp_rl.cli import main
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.dataset import collect_expert_data, load_expert_data, read_manifest
-from pfp_rl.data.synthetic import random_batch
+from pfp_rl.data.synthetic import random_sampler
 from pfp_rl.training.checkpoint import load_checkpoint, load_model
 from pfp_rl.training.distributed import weights_digest
 from pfp_rl.training.loop import train
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 EPISODES = 3
 SETTINGS = dict(image_size=(16, 16), duration=4, progress=False)
 
@@ -165,6 +166,7 @@ def _mount_tmpfs(folder: Path, megabytes: int) -> bool:
                           capture_output=True).returncode == 0
 
 
+@pytest.mark.slow
 def test_a_real_disk_filled_by_another_process_is_an_error_not_a_crash(tmp_path):
     # issue 14: the memmap's first write on a full disk killed the writer with SIGBUS (exit 139, no message)
     disk = tmp_path / "disk"
@@ -199,17 +201,17 @@ TRAIN = textwrap.dedent("""
     import pfp_rl.training.checkpoint as checkpoint
     import pfp_rl.training.loop as training
     from pfp_rl.config import PFPConfig
-    from pfp_rl.data.synthetic import random_batch
+    from pfp_rl.data.synthetic import random_sampler
     out, point, nth = sys.argv[1], sys.argv[2], int(sys.argv[3])
     config = PFPConfig.preset("debug").replace(train=dict(steps=8, checkpoint_every=2, eval_every=100,
                                                           pretrain_steps=2))
-    calls = [0]
+    calls, draw = [0], random_sampler(config)
 
     def sample():  # called once for the evaluation batch, then once per pre-training and training step
         calls[0] += point == "step"
         if point == "step" and calls[0] == nth:
             os._exit(137)
-        return random_batch(config, config.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
+        return draw()
 
     if point == "checkpoint":  # dies inside torch.save, with half a temporary file written (call 1: perception)
         save = torch.save
@@ -230,26 +232,34 @@ def _train_config() -> PFPConfig:
                                                         pretrain_steps=2))
 
 
-def _sampler(config: PFPConfig):
-    def sample():
-        return random_batch(config, config.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
-    return sample
+@contextlib.contextmanager
+def _one_thread():
+    """One torch thread, as the killed subprocesses run (OMP_NUM_THREADS=1): float sums depend on the thread
+    count, so weights are only bit-identical between runs with the same one."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory) -> str:
     """The weights digest of the same training run, never killed."""
     config = _train_config()
-    result = train(config, sample=_sampler(config), out=tmp_path_factory.mktemp("full"), progress=False,
-                   device="cpu", tensorboard=False)
+    with _one_thread():
+        result = train(config, sample=random_sampler(config), out=tmp_path_factory.mktemp("full"), progress=False,
+                       device="cpu", tensorboard=False)
     return weights_digest(load_model(result.checkpoint))
 
 
 def _resume_and_digest(out: Path) -> str:
     config = _train_config()
     resume = (out / "checkpoints" / "latest.pt").exists()  # killed before the first checkpoint: start again
-    result = train(config, sample=_sampler(config), out=out, progress=False, device="cpu", tensorboard=False,
-                   resume=resume)
+    with _one_thread():
+        result = train(config, sample=random_sampler(config), out=out, progress=False, device="cpu", tensorboard=False,
+                       resume=resume)
     return weights_digest(load_model(result.checkpoint))
 
 

@@ -13,13 +13,7 @@ from pfp_rl.cli import build_parser
 from pfp_rl.cli.train import parse_overrides
 from pfp_rl.config import PFPConfig
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args: str, timeout: float = 170) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "2"}
-    return subprocess.run([sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", *args],
-                          env=env, capture_output=True, text=True, timeout=timeout)
+REPO = Path(__file__).resolve().parents[2]
 
 
 def test_commands_are_registered():
@@ -67,9 +61,9 @@ def test_set_parses_numbers_and_tuples_to_the_field_types():
 
 
 @pytest.fixture(scope="module")
-def quick_demo(tmp_path_factory):
+def quick_demo(tmp_path_factory, run_cli):
     out = tmp_path_factory.mktemp("demo")
-    proc = _cli("demo", "--quick", "--out", str(out), "--no-progress")
+    proc = run_cli("demo", "--quick", "--out", str(out), "--no-progress")
     return out, proc
 
 
@@ -86,25 +80,25 @@ def test_quick_demo_runs_end_to_end(quick_demo):
 
 
 @pytest.mark.slow
-def test_eval_and_visualize_commands(quick_demo, tmp_path):
+def test_eval_and_visualize_commands(quick_demo, tmp_path, run_cli):
     out, proc = quick_demo
     assert proc.returncode == 0
     ckpt, data = out / "run" / "checkpoints" / "latest.pt", out / "data" / "test_intersection"
-    ev = _cli("eval", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "2", "--samples", "2",
+    ev = run_cli("eval", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "2", "--samples", "2",
               "--out", str(tmp_path / "eval"), "--device", "cpu")
     assert ev.returncode == 0, ev.stderr[-3000:]
     assert "Table 1" in ev.stdout and (tmp_path / "eval" / "eval.json").exists()
-    vis = _cli("visualize", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "1", "--samples", "2",
+    vis = run_cli("visualize", "--checkpoint", str(ckpt), "--data", str(data), "--sequences", "1", "--samples", "2",
                "--out", str(tmp_path / "pictures"), "--no-gif", "--device", "cpu")
     assert vis.returncode == 0, vis.stderr[-3000:]
     assert (tmp_path / "pictures" / "sequence_0.png").exists()
 
 
 @pytest.mark.slow
-def test_train_command_resumes_the_demo_run(quick_demo):
+def test_train_command_resumes_the_demo_run(quick_demo, run_cli):
     out, proc = quick_demo
     assert proc.returncode == 0
-    tr = _cli("train", "--data", str(out / "data" / "intersection"), "--preset", "debug", "--out", str(out / "run"),
+    tr = run_cli("train", "--data", str(out / "data" / "intersection"), "--preset", "debug", "--out", str(out / "run"),
               "--steps", "6", "--batch-size", "2", "--pretrain-steps", "2", "--resume", "--no-progress",
               "--device", "cpu")
     assert tr.returncode == 0, tr.stderr[-3000:]
@@ -112,16 +106,16 @@ def test_train_command_resumes_the_demo_run(quick_demo):
 
 
 @pytest.mark.slow
-def test_bad_input_gives_clear_errors(quick_demo, tmp_path):
+def test_bad_input_gives_clear_errors(quick_demo, tmp_path, run_cli):
     out, _ = quick_demo
     data = out / "data" / "intersection"
-    wrong = _cli("train", "--data", str(data), "--preset", "cpu", "--out", str(tmp_path / "run"), "--no-progress")
+    wrong = run_cli("train", "--data", str(data), "--preset", "cpu", "--out", str(tmp_path / "run"), "--no-progress")
     assert wrong.returncode == 2 and "collected at 32x32 pixels but the config ('cpu') expects 64x64" in wrong.stderr
-    missing = _cli("train", "--data", str(tmp_path / "nothing"), "--preset", "debug", "--out", str(tmp_path / "r"))
+    missing = run_cli("train", "--data", str(tmp_path / "nothing"), "--preset", "debug", "--out", str(tmp_path / "r"))
     assert missing.returncode == 2 and "No expert dataset" in missing.stderr
     broken = tmp_path / "broken.pt"
     broken.write_bytes((out / "run" / "checkpoints" / "latest.pt").read_bytes()[:2000])
-    ev = _cli("eval", "--checkpoint", str(broken), "--data", str(data))
+    ev = run_cli("eval", "--checkpoint", str(broken), "--data", str(data))
     assert ev.returncode == 2 and "truncated or corrupt" in ev.stderr
 
 

@@ -175,11 +175,11 @@ def test_bad_collection_arguments(tmp_path, kwargs, match):
         collect_expert_data(tmp_path / "x", args.pop("scenario"), args.pop("episodes"), **args, progress=False)
 
 
-def test_cli_collect(tmp_path):
+@pytest.mark.slow
+def test_cli_collect(tmp_path, run_cli):
     out = tmp_path / "cli"
-    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main(sys.argv[1:]))", "collect", "--scenario", "roundabout", "--episodes", "1",
-           "--duration", "1", "--resolution", "16", "--out", str(out), "--no-progress"]
-    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    done = run_cli("collect", "--scenario", "roundabout", "--episodes", "1", "--duration", "1", "--resolution", "16",
+                   "--out", out, "--no-progress", timeout=120)
     assert done.returncode == 0, done.stderr
     assert json.loads((out / MANIFEST).read_text())["episodes"] == 1
     from pfp_rl.cli import main

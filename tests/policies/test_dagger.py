@@ -2,9 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -121,29 +118,23 @@ def test_fit_control_head_lowers_the_loss_and_changes_nothing_else(dagger_data, 
 
 
 @pytest.mark.slow
-def test_cli_collect_dagger_then_imitate(checkpoint, tmp_path):
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cli = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())"]
+def test_cli_collect_dagger_then_imitate(checkpoint, tmp_path, run_cli):
     data = tmp_path / "dagger"
-    proc = subprocess.run([*cli, "collect", "--scenario", "roundabout", "--episodes", "1", "--duration", "4",
-                           "--resolution", f"{SIZE[0]}x{SIZE[1]}", "--dagger", str(checkpoint), "--expert-frames",
-                           str(N_C + 1), "--out", str(data), "--no-progress"],
-                          capture_output=True, text=True, timeout=300, env=env)
+    proc = run_cli("collect", "--scenario", "roundabout", "--episodes", "1", "--duration", "4",
+                   "--resolution", f"{SIZE[0]}x{SIZE[1]}", "--dagger", str(checkpoint), "--expert-frames",
+                   str(N_C + 1), "--out", str(data), "--no-progress")
     assert proc.returncode == 0, proc.stderr
-    proc = subprocess.run([*cli, "imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "3",
-                           "--batch-size", "2", "--out", str(tmp_path / "run"), "--no-progress"],
-                          capture_output=True, text=True, timeout=300, env=env)
+    proc = run_cli("imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "3",
+                   "--batch-size", "2", "--out", str(tmp_path / "run"), "--no-progress")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert summary["steps"] == 3 and load_model(summary["checkpoint"]).config == CFG
-    proc = subprocess.run([*cli, "imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
-                           "--set", "control.pool_size=2", "--out", str(tmp_path / "grid"), "--no-progress"],
-                          capture_output=True, text=True, timeout=300, env=env)
+    proc = run_cli("imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
+                   "--set", "control.pool_size=2", "--out", str(tmp_path / "grid"), "--no-progress")
     assert proc.returncode == 0, proc.stderr
     assert load_model(tmp_path / "grid" / "checkpoints" / "latest.pt").config.control.pool_size == 2
-    proc = subprocess.run([*cli, "imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
-                           "--set", "future.layers=1", "--out", str(tmp_path / "bad")], capture_output=True, text=True,
-                          timeout=300, env=env)
+    proc = run_cli("imitate", "--checkpoint", str(checkpoint), "--data", str(data), "--steps", "2",
+                   "--set", "future.layers=1", "--out", str(tmp_path / "bad"))
     assert proc.returncode == 2 and "control head only" in proc.stderr
 
 

@@ -7,29 +7,20 @@ import pytest
 import torch
 
 from pfp_rl.config import PFPConfig
-from pfp_rl.data.dataset import collect_expert_data
-from pfp_rl.data.sources import MixedSequenceSource, fixed_batches, open_datasets
+from pfp_rl.data.sampling import SequenceSampler
+from pfp_rl.data.sources import fixed_batches, open_datasets
 from pfp_rl.envs.bev import CLASSES
 from pfp_rl.models import build_model
 from pfp_rl.training.pretrain import pretrain_perception, single_frame_iou
 
 
-@pytest.fixture(scope="module")
-def tiny_set(tmp_path_factory):
-    """Two 6 s intersection episodes at 32x32 (debug preset): cars, the ego, lanes, road, off-road."""
-    path = tmp_path_factory.mktemp("pretrain") / "intersection"
-    collect_expert_data(path, "intersection", 2, seed=3, image_size=(32, 32), duration=6, progress=False)
-    return path
-
-
-@pytest.mark.slow
-def test_regression_pretraining_reaches_every_class_of_a_tiny_set(tiny_set):
+def test_regression_pretraining_reaches_every_class_of_a_tiny_intersection(tiny_intersection):
     # 300 steps (the old cpu preset) left the vehicle and ego IoU at exactly 0 and froze it so.
     cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "repeat"})
-    datasets = open_datasets([tiny_set], cfg)
+    datasets = open_datasets([tiny_intersection], cfg)
     torch.manual_seed(0)
-    sample = MixedSequenceSource(datasets, sequence_length=cfg.data.sequence_length, batch_size=4,
-                                 present_index=cfg.data.present_index, balanced=False)
+    sample = SequenceSampler(datasets, sequence_length=cfg.data.sequence_length, batch_size=4,
+                             present_index=cfg.data.present_index, balanced=False)
     model = build_model(cfg)
     frames = fixed_batches(datasets, cfg, sequences=8, batch_size=8)
     curve = []

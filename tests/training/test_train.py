@@ -13,28 +13,21 @@ import torch
 
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.sources import check_dataset
-from pfp_rl.data.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch, random_sampler
 from pfp_rl.models import build_model
 from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
 from pfp_rl.training.distributed import weights_digest
 from pfp_rl.training.loop import TrainingDiverged, sample_diversity, train
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _config(**train) -> PFPConfig:
     return PFPConfig.preset("debug").replace(train={"steps": 4, "checkpoint_every": 2, "eval_every": 4, **train})
 
 
-def _sampler(config: PFPConfig):
-    """Synthetic batches drawn from torch's global RNG, as the real sampler's are."""
-    def sample():
-        return random_batch(config, config.train.batch_size, seed=int(torch.randint(0, 2**31, ())))
-    return sample
-
-
 def _train(config, out, **kw):
-    return train(config, sample=_sampler(config), out=out, progress=False, device="cpu", tensorboard=False, **kw)
+    return train(config, sample=random_sampler(config), out=out, progress=False, device="cpu", tensorboard=False, **kw)
 
 
 def test_train_writes_checkpoint_logs_and_summary(tmp_path):
@@ -218,7 +211,7 @@ def test_missing_data_is_a_clear_error(tmp_path):
 _WORKER = """
 import sys, torch
 from pfp_rl.config import PFPConfig
-from pfp_rl.data.synthetic import random_batch
+from pfp_rl.data.synthetic import random_batch, random_sampler
 from pfp_rl.training.loop import train
 cfg = PFPConfig.preset("debug").replace(train={"steps": 3, "checkpoint_every": 2, "eval_every": 3})
 def sample():

@@ -82,14 +82,14 @@ def test_constant_motion_stands_beside_repeat_frame_and_older_studies_render_das
     for scores in report["perception"].values():
         del scores["m_perception_vs_constant_motion"], scores["mean"]["m_perception_vs_constant_motion"]
     text = render_report(_results(report), partial=True)
-    row = next(line for line in text.splitlines() if line.startswith("|  | Constant motion"))
+    row = next(line for line in text.splitlines() if line.startswith("| | Constant motion"))
     assert set(row.strip("| ").split(" | ")[1:]) == {"–"}
 
 
 @pytest.mark.slow
 def test_quick_study_writes_every_table_and_resumes(tmp_path: Path):
     out = tmp_path / "study"
-    cmd = [sys.executable, str(Path(__file__).resolve().parents[1] / "benchmarks" / "study.py"), "--quick",
+    cmd = [sys.executable, str(Path(__file__).resolve().parents[2] / "benchmarks" / "study.py"), "--quick",
            "--out", str(out)]
     # A budget spent by the data collection: nothing trained, a partial report with every table.
     cut = subprocess.run(cmd + ["--time-budget", "0.5"], capture_output=True, text=True, timeout=600)

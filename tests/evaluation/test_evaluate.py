@@ -153,3 +153,20 @@ def test_repeat_frame_fills_invalid_depth_with_the_median_valid_depth():
     rep = repeat_frame(batch, present_index=t, future_frames=n_f)["depth"][:, 0, 0]
     assert rep[0, 0, :3].tolist() == [1.0, 2.0, 3.0] and (rep[0].flatten()[3:] == 2.0).all()
     assert (rep[1] == 1.0).all()
+
+
+def test_the_same_seed_gives_the_same_report_and_leaves_the_global_rng_alone(tiny_intersection, tmp_path):
+    # issue 16's behaviour check found it: the latent samples were drawn unseeded, so `pfp-rl eval --seed`
+    # gave other one-sample numbers on every run
+    from pfp_rl.evaluation.evaluate import evaluate_checkpoint
+    from pfp_rl.training.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    checkpoint = save_checkpoint(tmp_path / "model.pt", model=build_model(CFG), rng=False)
+    state = torch.get_rng_state()
+    first, second = (evaluate_checkpoint(checkpoint, tiny_intersection, sequences=4, batch_size=2, num_samples=2, seed=5)
+                     for _ in range(2))
+    assert torch.equal(torch.get_rng_state(), state)
+    assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
+    other = evaluate_checkpoint(checkpoint, tiny_intersection, sequences=4, batch_size=2, num_samples=2, seed=6)
+    assert other["perception"]["sample"] != first["perception"]["sample"]
