@@ -28,6 +28,7 @@ _EXPORTS: dict[str, str] = {
     # the imagined env and its reward
     "PFPWorldModelEnv": "pfp_rl.envs.world_model",
     "SceneReward": "pfp_rl.envs.scene_reward",
+    "RewardWeights": "pfp_rl.envs.scene_reward",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -2,6 +2,9 @@
 on a ring of pixels around the ego."""
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -31,6 +34,33 @@ def ego_ring_mask(spec: BEVSpec, *, length: float = EGO_LENGTH, width: float = E
     return ring
 
 
+@dataclass(frozen=True)
+class RewardWeights:
+    """The weights of :class:`SceneReward`'s terms, per imagined step.
+
+    Attributes:
+        progress: per metre the ego advances in one frame.
+        collision: per unit of collision risk (the ring's mean p(vehicle) + p(obstacle), in [0, 1]).
+        off_road: per unit of off-road mass on the ring (in [0, 1]).
+        collision_threshold: collision risk above which the step is a predicted crash (terminated).
+        crash_penalty: paid once when an imagined episode ends in a crash: 10 steps at full collision
+            risk by default, more than any N_f-step near miss (see :class:`SceneReward`).
+    """
+
+    progress: float = 0.1
+    collision: float = 10.0
+    off_road: float = 2.0
+    collision_threshold: float = 0.5
+    crash_penalty: float = 100.0
+
+    def __post_init__(self) -> None:
+        negative = {k: v for k, v in dataclasses.asdict(self).items() if k != "collision_threshold" and v < 0}
+        if negative:
+            raise ValueError(f"reward weights must be >= 0, got {negative}.")
+        if not 0 < self.collision_threshold < 1:
+            raise ValueError(f"collision_threshold must be in (0, 1) (a collision risk), got {self.collision_threshold}.")
+
+
 class SceneReward(nn.Module):
     """Reward and termination from one predicted frame.
 
@@ -42,9 +72,9 @@ class SceneReward(nn.Module):
     * ``progress`` = metres the ego advances in one frame, read off the predicted flow: static world
       points (road, markings, off-road) move down the ego view (+row) by the ego's displacement, so
       progress = metres_per_pixel * sum_px p_static * flow_row / sum_px p_static (0 without flow);
-    * ``reward = progress_weight * progress - collision_weight * collision_risk
-      - off_road_weight * off_road - crash_penalty * terminated``;
-    * ``terminated`` (a predicted collision) when collision_risk > collision_threshold.
+    * ``reward = w.progress * progress - w.collision * collision_risk - w.off_road * off_road
+      - w.crash_penalty * terminated`` with ``w`` the :class:`RewardWeights`;
+    * ``terminated`` (a predicted collision) when collision_risk > ``w.collision_threshold``.
 
     The crash penalty is there because planners ignore the rewards after an imagined episode ends
     (torchrl's ``_mask_post_done_reward``): without it, crashing at once would cost one step of
@@ -60,18 +90,17 @@ class SceneReward(nn.Module):
         collision_risk, off_road, progress: each [*, 1]
     """
 
-    def __init__(self, ring: torch.Tensor, *, metres_per_pixel: float = 1.0, progress_weight: float = 0.1,
-                 collision_weight: float = 10.0, off_road_weight: float = 2.0,
-                 collision_threshold: float = 0.5, crash_penalty: float = 100.0) -> None:
+    def __init__(self, ring: torch.Tensor, *, metres_per_pixel: float = 1.0,
+                 weights: RewardWeights = RewardWeights()) -> None:
         super().__init__()
         if ring.dtype != torch.bool or ring.ndim != 2 or not ring.any():
             raise ValueError(f"ring must be a non-empty [H, W] bool mask, got {ring.dtype} of shape {tuple(ring.shape)}.")
+        if not isinstance(weights, RewardWeights):
+            raise TypeError(f"weights must be a RewardWeights, got {type(weights).__name__}.")
         self.register_buffer("ring_index", ring.flatten().nonzero().squeeze(-1), persistent=False)
         self.image_size = tuple(ring.shape)
         self.metres_per_pixel = metres_per_pixel
-        self.progress_weight, self.collision_weight = progress_weight, collision_weight
-        self.off_road_weight, self.collision_threshold = off_road_weight, collision_threshold
-        self.crash_penalty = crash_penalty
+        self.weights = weights
 
     @classmethod
     def from_bev_spec(cls, spec: BEVSpec, **kwargs) -> SceneReward:
@@ -95,10 +124,11 @@ class SceneReward(nn.Module):
             static = 1.0 - probs[..., VEHICLE, :, :] - probs[..., EGO, :, :] - probs[..., OBSTACLE, :, :]
             moved = (static * flow[..., 1, :, :]).sum((-1, -2)) / static.sum((-1, -2)).clamp_min(1e-6)
             progress = self.metres_per_pixel * moved.unsqueeze(-1)
-        crashed = collision > self.collision_threshold
-        reward = (self.progress_weight * progress - self.collision_weight * collision
-                  - self.off_road_weight * off_road - self.crash_penalty * crashed.to(collision.dtype))
+        crashed = collision > self.weights.collision_threshold
+        w = self.weights
+        reward = (w.progress * progress - w.collision * collision - w.off_road * off_road
+                  - w.crash_penalty * crashed.to(collision.dtype))
         return reward, crashed, collision, off_road, progress
 
 
-__all__ = ["EGO_LENGTH", "EGO_WIDTH", "SceneReward", "ego_ring_mask"]
+__all__ = ["EGO_LENGTH", "EGO_WIDTH", "RewardWeights", "SceneReward", "ego_ring_mask"]

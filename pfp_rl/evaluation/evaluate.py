@@ -122,6 +122,8 @@ def evaluate(
         oracle), ``sample``, ``mean_latent``, ``best_of_N``), ``diversity`` (DDM per task),
         ``control`` (balanced MAE per extrapolation step), ``present_entropy``.
     """
+    # One pass feeds every table: each batch is sampled once and all methods score the same draws, so the
+    # per-batch steps share their tensors and stay in one loop.
     if num_samples < 2:
         raise ValueError(f"num_samples must be >= 2 (best-of-N and DDM compare samples), got {num_samples}.")
     io = model.io
@@ -135,7 +137,7 @@ def evaluate(
     baselines = {name: fn for name, fn in BASELINES.items() if name != "constant_motion" or t >= 1}
     methods = {name: _Accumulator() for name in (*baselines, "sample", "mean_latent", best_name)}
     ddm: list[torch.Tensor] = []
-    seg_targets, entropies, ctrl_pred, ctrl_true, ctrl_steer = [], [], [], [], []
+    seg_targets, entropies, controls = [], [], []
     sequences = 0
     for batch in batches:
         batch = batch.to(device)
@@ -161,13 +163,7 @@ def evaluate(
 
         if keys.PRESENT_SCALE in sampled.keys(include_nested=True):
             entropies.append(differential_entropy(sampled.get(keys.PRESENT_SCALE)[0]).cpu())
-        out = {name: sampled.get((keys.CONTROL, name))[0].cpu() for name in
-               ("speed", "acceleration", "steering", "steering_rate")}
-        ctrl_pred.append(torch.cat([extrapolate_control(out["speed"], out["acceleration"], n_c),
-                                    extrapolate_control(out["steering"], out["steering_rate"], n_c)], -1))  # [B, N_c, 2]
-        window = slice(t, t + n_c)
-        ctrl_true.append(torch.cat([batch.get(keys.SPEED)[:, window], batch.get(keys.STEERING)[:, window]], -1).cpu())
-        ctrl_steer.append(batch.get(keys.STEERING)[:, t, 0].cpu())
+        controls.append(_controls(sampled, batch, present_index=t, control_horizon=n_c))
     if sequences == 0:
         raise ValueError("evaluate() got no batches; pass a non-empty iterable of held-out sequences.")
 
@@ -179,7 +175,7 @@ def evaluate(
     ddm_all = torch.cat(ddm)  # [sequences, N_f, 3]
     diversity = {task: ddm_all[..., i].nanmean(0).tolist() for i, task in enumerate(PERCEPTION_TASKS)}
     diversity["mean"] = {task: _nanmean(diversity[task]) for task in PERCEPTION_TASKS}
-    pred, true, steer = torch.cat(ctrl_pred), torch.cat(ctrl_true), torch.cat(ctrl_steer)
+    pred, true, steer = (torch.cat(parts) for parts in zip(*controls))
     control = {
         name: [float(balanced_control_mae(pred[:, i, c], true[:, i, c], steer)) for i in range(n_c)]
         for c, name in enumerate(("speed", "steering"))
@@ -199,6 +195,19 @@ def evaluate(
         "control": control,
         "present_entropy": None if entropy is None else {"mean": float(entropy.mean()), "std": float(entropy.std())},
     }
+
+
+def _controls(sampled: TensorDictBase, batch: TensorDictBase, *, present_index: int, control_horizon: int
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The first sample's extrapolated (speed, steering) [B, N_c, 2], the expert's [B, N_c, 2] and the expert's
+    present steering [B] (the balancing bins), on the CPU."""
+    out = {name: sampled.get((keys.CONTROL, name))[0].cpu() for name in ("speed", "acceleration", "steering",
+                                                                          "steering_rate")}
+    predicted = torch.cat([extrapolate_control(out["speed"], out["acceleration"], control_horizon),
+                           extrapolate_control(out["steering"], out["steering_rate"], control_horizon)], -1)
+    window = slice(present_index, present_index + control_horizon)
+    expert = torch.cat([batch.get(keys.SPEED)[:, window], batch.get(keys.STEERING)[:, window]], -1).cpu()
+    return predicted, expert, batch.get(keys.STEERING)[:, present_index, 0].cpu()
 
 
 def evaluate_checkpoint(

@@ -67,40 +67,23 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     """
     if threads is not None:
         torch.set_num_threads(threads)
-    from pfp_rl.evaluation.evaluate import evaluate_checkpoint, format_markdown, write_report
+    from pfp_rl.evaluation.evaluate import format_markdown
     from pfp_rl.evaluation.pictures import visualize
     from pfp_rl.training.loop import train
 
     size = DEMO_SIZES["quick" if quick else "full"]
     out = Path(out)
-    config = PFPConfig.preset(size.preset)
-    image_size = config.data.image_size
-    eval_every = max(1, size.steps // 4)
-    config = config.replace(train={"steps": size.steps, "batch_size": size.batch_size,
-                                   "pretrain_steps": size.pretrain_steps, "eval_every": eval_every,
-                                   "checkpoint_every": max(1, size.steps // 8), "log_every": max(1, size.steps // 60)})
+    config = _demo_config(size)
     times: dict[str, float] = {}
 
-    def stage(name: str):
-        print(f"\n== {name} ==", flush=True)
-        return time.monotonic()
-
-    start = stage(f"1/4 collect expert data ({sum(size.episodes.values())} + {sum(size.test_episodes.values())} "
-                  f"episodes, {workers} workers)")
-    from pfp_rl.data.dataset import collect_until
-
-    collect = dict(image_size=tuple(image_size), duration=size.duration, workers=workers, progress=progress)
-    train_paths, test_paths = [], []
-    for scenario, n in size.episodes.items():
-        train_paths.append(out / "data" / scenario)
-        collect_until(train_paths[-1], scenario, n, seed=0, **collect)
-    for scenario, n in size.test_episodes.items():
-        test_paths.append(out / "data" / f"test_{scenario}")
-        collect_until(test_paths[-1], scenario, n, seed=10_000, **collect)
+    start = _stage(f"1/4 collect expert data ({sum(size.episodes.values())} + {sum(size.test_episodes.values())} "
+                   f"episodes, {workers} workers)")
+    train_paths, test_paths = _collect(out / "data", size, image_size=tuple(config.data.image_size), workers=workers,
+                                       progress=progress)
     times["collect"] = time.monotonic() - start
 
     minutes = train_minutes if train_minutes is not None else size.train_minutes
-    start = stage(f"2/4 train the {size.preset} preset (up to {size.steps} steps or {minutes:g} min)")
+    start = _stage(f"2/4 train the {size.preset} preset (up to {size.steps} steps or {minutes:g} min)")
     run_dir = out / "run"
     ckpt = run_dir / "checkpoints" / "latest.pt"
     result = train(config, data=train_paths, eval_data=test_paths, out=run_dir, device=device,
@@ -108,20 +91,16 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
                    eval_sequences=min(8, size.eval_sequences))
     times["train"] = time.monotonic() - start
 
-    start = stage(f"3/4 evaluate on {size.eval_sequences} held-out sequences")
-    report = evaluate_checkpoint(ckpt, test_paths, sequences=size.eval_sequences, batch_size=8, num_samples=4,
-                                 device=device)
-    md, js = write_report(report, run_dir / "eval")
+    start = _stage(f"3/4 evaluate on {size.eval_sequences} held-out sequences")
+    report, md, js = _evaluate(ckpt, test_paths, run_dir / "eval", size, device=device)
     shipped = None
     if not quick:  # a few minutes of training are not the shipped hour: show both, on the same windows
         from pfp_rl.study.run import default_checkpoint
 
-        shipped = evaluate_checkpoint(default_checkpoint("model"), test_paths, sequences=size.eval_sequences,
-                                      batch_size=8, num_samples=4, device=device)
-        write_report(shipped, out / "shipped_eval")
+        shipped = _evaluate(default_checkpoint("model"), test_paths, out / "shipped_eval", size, device=device)[0]
     times["evaluate"] = time.monotonic() - start
 
-    start = stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
+    start = _stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
     from pfp_rl.data.sources import fixed_batches
     from pfp_rl.training.checkpoint import load_model
 
@@ -144,12 +123,55 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
         print(f"The shipped model ({shipped['checkpoint']}, trained for an hour by the README's recipe) on the same "
               f"held-out windows, for comparison (also in {out / 'shipped_eval'}):\n")
         print(format_markdown(shipped, per_horizon=False))
+    _print_where(summary, times, run_dir, result)
+    return summary
+
+
+def _demo_config(size: DemoSize) -> PFPConfig:
+    """The size's preset with its training steps, batch and pre-training, evaluated 4 times along the way."""
+    return PFPConfig.preset(size.preset).replace(train={
+        "steps": size.steps, "batch_size": size.batch_size, "pretrain_steps": size.pretrain_steps,
+        "eval_every": max(1, size.steps // 4), "checkpoint_every": max(1, size.steps // 8),
+        "log_every": max(1, size.steps // 60)})
+
+
+def _stage(name: str) -> float:
+    print(f"\n== {name} ==", flush=True)
+    return time.monotonic()
+
+
+def _collect(root: Path, size: DemoSize, *, image_size: tuple[int, int], workers: int, progress: bool
+             ) -> tuple[list[Path], list[Path]]:
+    """The training folders (seeds from 0) and the held-out ones (seeds from 10000), continued if a run
+    stopped halfway."""
+    from pfp_rl.data.dataset import collect_until
+
+    collect = dict(image_size=image_size, duration=size.duration, workers=workers, progress=progress)
+    train_paths = [root / scenario for scenario in size.episodes]
+    test_paths = [root / f"test_{scenario}" for scenario in size.test_episodes]
+    for path, (scenario, n) in zip(train_paths, size.episodes.items()):
+        collect_until(path, scenario, n, seed=0, **collect)
+    for path, (scenario, n) in zip(test_paths, size.test_episodes.items()):
+        collect_until(path, scenario, n, seed=10_000, **collect)
+    return train_paths, test_paths
+
+
+def _evaluate(checkpoint: Path, test_paths: list[Path], out: Path, size: DemoSize, *, device: str | None
+              ) -> tuple[dict, Path, Path]:
+    """The report of ``checkpoint`` on the held-out windows, and the Markdown and JSON written to ``out``."""
+    from pfp_rl.evaluation.evaluate import evaluate_checkpoint, write_report
+
+    report = evaluate_checkpoint(checkpoint, test_paths, sequences=size.eval_sequences, batch_size=8, num_samples=4,
+                                 device=device)
+    return (report, *write_report(report, out))
+
+
+def _print_where(summary: dict, times: dict[str, float], run_dir: Path, result) -> None:
     print("== done ==")
     print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items())
           + f" (total {sum(times.values()) / 60:.1f} min)")
     print(f"data:        {', '.join(summary['data'])}  (held out: {', '.join(summary['test_data'])})")
-    print(f"checkpoint:  {ckpt}  ({result.step} steps, stopped by {result.stopped})")
+    print(f"checkpoint:  {summary['checkpoint']}  ({result.step} steps, stopped by {result.stopped})")
     print(f"logs:        {run_dir / 'logs' / 'scalars'}")
-    print(f"tables:      {md}  and  {js}")
+    print(f"tables:      {summary['eval_markdown']}  and  {summary['eval_json']}")
     print(f"pictures:    {', '.join(summary['pictures'])}  (+ .gif)")
-    return summary

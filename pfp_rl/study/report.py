@@ -67,7 +67,7 @@ def _how(results: dict[str, Any], *, partial: bool) -> list[str]:
     return lines + [""]
 
 
-def _table1markdown_table(tables: dict) -> str:
+def _table1_markdown(tables: dict) -> str:
     header = ["", "Temporal model", "M_perc. ↑", "paper", "M_perc. vs const. motion ↑", "Depth SILog ↓", "paper",
               "Flow EPE ↓", "paper", "Seg. IoU ↑", "paper"]
     rows = []
@@ -80,7 +80,7 @@ def _table1markdown_table(tables: dict) -> str:
     return markdown_table(header, rows, "ll" + "r" * 9)
 
 
-def _per_stepmarkdown_table(tables: dict, metric: str) -> str:
+def _per_step_markdown(tables: dict, metric: str) -> str:
     finished = [r for r in tables["table1"] if r["per_step"]]
     if not finished:
         return "(no finished variant)"
@@ -97,6 +97,11 @@ def _relative(path: str, base: str | None) -> str:
     return os.path.relpath(path, base) if base else path
 
 
+def _num_samples(tables: dict) -> int | str:
+    """Latent samples per test window, as the sampling table recorded it ("N" before any variant finished)."""
+    return next((r["num_samples"] for r in tables["table1_sampling"] if "num_samples" in r), "N")
+
+
 def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | None = None) -> str:
     """The whole ``RESULTS.md`` (figure links relative to ``report_dir``)."""
     tables = build_tables(results)
@@ -109,6 +114,21 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
            "Compare orderings and signs, not values.", ""]
     out += _how(results, partial=partial)
 
+    out += _table1_section(tables)
+    out += _table2_section(tables)
+    out += _table4_section(tables)
+    out += _ablations_section(tables)
+    out += _driving_section(tables)
+    out += _entropy_section(tables)
+    out += _collapse_section(tables)
+    out += _claims_section(tables)
+    out += _closing_section(tables, meta, report_dir)
+    return "\n".join(out)
+
+
+def _table1_section(tables: dict) -> list[str]:
+    """Table 1 (future prediction), its per-step tables and the latent-sampling table."""
+    out: list[str] = []
     n_f = next((len(r["per_step"]["segmentation"]) for r in tables["table1"] if r["per_step"]), None)
     out += ["## Table 1: future prediction", "",
             f"Mean over the {n_f or 'N_f'} predicted future frames (i = 1..N_f). Segmentation: mean IoU pooled over "
@@ -118,20 +138,26 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "(`pfp_rl.evaluation.baselines`, docs/BASELINES.md); the ego-centred scene scrolls, so it is a far stronger "
             "baseline, and every row's M_perception against it is shown too. The true-flow warp uses the future "
             "flow labels: an oracle bounding any model that warps the present, not a competitor. Probabilistic rows use one latent sample from the present distribution "
-            "(the paper's inference); mean-latent and best-of-N are below.", "", _table1markdown_table(tables), ""]
+            "(the paper's inference); mean-latent and best-of-N are below.", "", _table1_markdown(tables), ""]
     for metric, title in (("m_perception", "M_perception"),
                           ("m_perception_vs_constant_motion", "M_perception vs constant motion"),
                           ("segmentation", "Segmentation IoU ↑"),
                           ("depth", "Depth SILog ↓"), ("flow", "Flow EPE ↓")):
-        out += [f"<details><summary>Table 1 per future step: {title}</summary>", "", _per_stepmarkdown_table(tables, metric),
+        out += [f"<details><summary>Table 1 per future step: {title}</summary>", "", _per_step_markdown(tables, metric),
                 "", "</details>", ""]
     rows = [[r["label"], format_percent(r.get("sample")), format_percent(r.get("mean_latent")), format_percent(r.get("best_of_n"))]
             for r in tables["table1_sampling"]]
-    n = next((r["num_samples"] for r in tables["table1_sampling"] if "num_samples" in r), "N")
+    n = _num_samples(tables)
     out += ["Probabilistic models, M_perception by how the latent is chosen: one sample, the present mean, and the "
             f"best of {n} samples per window (an oracle: it shows whether some sample covers the true future).", "",
             markdown_table(["Temporal model (prob.)", "sample", "mean latent", f"best of {n}"], rows), ""]
+    return out
 
+
+def _table2_section(tables: dict) -> list[str]:
+    """Table 2: diversity distance."""
+    out: list[str] = []
+    n = _num_samples(tables)
     rows = [[r["label"], format_number(r["depth"]), format_number(r["paper"]["depth"]), format_number(r["flow"]), format_number(r["paper"]["flow"]),
              format_number(r["segmentation"]), format_number(r["paper"]["segmentation"])] for r in tables["table2"]]
     out += ["## Table 2: diversity distance (DDM, ↓)", "",
@@ -139,7 +165,12 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "averaged; d = SILog, EPE, 1 - IoU. A collapsed present distribution (all samples equal) gives "
             "DDM = the single sample's error.", "",
             markdown_table(["Temporal model (prob.)", "Depth", "paper", "Flow", "paper", "Seg.", "paper"], rows), ""]
+    return out
 
+
+def _table4_section(tables: dict) -> list[str]:
+    """Table 4: the driving policy, open loop."""
+    out: list[str] = []
     rows = [[_group(r), r["label"], format_percent(r["m_perception"]), format_percent(r["paper"]["m_perception"]),
              format_number(r["steering"], ".4f"), format_number(r["paper"]["steering"]), format_number(r["speed"], ".4f"),
              format_number(r["paper"]["speed"])] for r in tables["table4"]]
@@ -150,7 +181,12 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "future).",
             "", markdown_table(["", "Temporal model", "M_perc.", "paper", "Steering ↓", "paper", "Speed ↓", "paper"], rows,
                     "ll" + "r" * 6), ""]
+    return out
 
+
+def _ablations_section(tables: dict) -> list[str]:
+    """Appendix A.3: the Temporal Block ablations."""
+    out: list[str] = []
     steps = tables["ablations"][0]["steps"]
     rows = [[r["label"], format_number(r["iou_mid"]), format_number(r["paper"]["iou_5"]), format_number(r["iou_end"]),
              format_number(r["paper"]["iou_10"]), format_percent(r["m_perception"])] for r in tables["ablations"]]
@@ -160,7 +196,12 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             f"{steps[1] / 5:.1f} s; the paper's are on Cityscapes at 17 Hz: 0.29 s and 0.59 s).", "",
             markdown_table(["Temporal Block variant", f"IoU i={steps[0]}", "paper i=5", f"IoU i={steps[1]}", "paper i=10",
                  "M_perc."], rows), ""]
+    return out
 
+
+def _driving_section(tables: dict) -> list[str]:
+    """Closed-loop driving: expert, imitation, planner."""
+    out: list[str] = []
     out += ["## Closed-loop driving", ""]
     if tables["driving"]:
         rows = [[r["policy"], r["variant"] or "-", r["scenario"], str(r["episodes"]), format_number(r["collision_rate"], ".2f"),
@@ -173,7 +214,12 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                      "completion", "ms/decision"], rows, "lll" + "r" * 7), ""]
     else:
         out += ["Not run yet (it runs once every variant has finished).", ""]
+    return out
 
+
+def _entropy_section(tables: dict) -> list[str]:
+    """Section 5.2's claim: the present entropy flags ambiguous scenes."""
+    out: list[str] = []
     out += ["## Does the present distribution's entropy flag ambiguous scenes?", "",
             "Paper, section 5.2: simple scenes have a low-entropy present distribution, intersections and roundabouts "
             "a high one. Differential entropy of the present distribution per test window; AUROC of entropy as a "
@@ -189,7 +235,12 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                      "AUROC intersection", "AUROC roundabout"], rows), ""]
     else:
         out += ["(no probabilistic variant finished)", ""]
+    return out
 
+
+def _collapse_section(tables: dict) -> list[str]:
+    """Latent-collapse diagnostics."""
+    out: list[str] = []
     out += ["## Latent collapse diagnostics", "",
             "If the present distribution collapses (sigma -> 0, or the predictor ignores the latent), samples are "
             "identical, probabilistic = deterministic, and DDM = plain error. sigma: mean present-distribution "
@@ -204,12 +255,22 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
                      "KL loss (x lambda_p)", "DDM seg."], rows), ""]
     else:
         out += ["(no probabilistic variant finished)", ""]
+    return out
 
+
+def _claims_section(tables: dict) -> list[str]:
+    """The paper's claims, each with whether it holds here."""
+    out: list[str] = []
     out += ["## The paper's claims, checked here", ""]
     verdict = {True: "yes", False: "**no**", None: "n/a (not finished)"}
     out += [markdown_table(["Claim", "Holds here?", "Evidence"], [[c["claim"], verdict[c["holds"]], c["evidence"]]
                                                        for c in tables["claims"]], "lll"), ""]
+    return out
 
+
+def _closing_section(tables: dict, meta: dict, report_dir: str | None) -> list[str]:
+    """Figures, shipped checkpoints, this run's notes, and how the study differs from the paper."""
+    out: list[str] = []
     figures = meta.get("figures") or []
     if figures:
         out += ["## Sampled futures at an intersection", "",
@@ -235,4 +296,4 @@ def render_report(results: dict[str, Any], *, partial: bool, report_dir: str | N
             "per variant on CPU; the paper trained 200k steps on 8 GPUs on 30 h of driving.",
             "- Table A.3 and the ablations: the paper's are on Cityscapes; ours on the same highway-env test set "
             "as Table 1.", ""]
-    return "\n".join(out)
+    return out

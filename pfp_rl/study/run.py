@@ -316,36 +316,69 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         report: where to write the Markdown report (and ``.json`` beside it); default ``OUT/RESULTS.md``.
         command: the command line to record in the report.
     """
-    from pfp_rl.study.outputs import m_perception_of, make_figures, run_driving, ship_checkpoints
-
     out = Path(out)
     report = Path(report) if report is not None else out / "RESULTS.md"
     start = time.monotonic()
     if settings.threads is not None:
         torch.set_num_threads(settings.threads)
+    _warn_if_busy()
+    variants = settings.selected()
+    meta = _StudyLog(out / "study.json", settings, command, start)
+    log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
+    batches = _prepare(settings, out, meta)
+    deadline = None if settings.time_budget_s is None else time.time() + settings.time_budget_s - (time.monotonic() - start)
+    notes: list[str] = []
+    partial = _train_variants(settings, out, variants, batches, deadline, meta=meta, notes=notes, report=report)
+    done = load_results(out)["variants"]
+    missing = [v.name for v in variants if v.name not in done]
+    if not partial and not missing:
+        _after_the_tables(settings, out, report, done, batches, meta=meta, notes=notes)
+    partial = partial or bool(missing)
+    meta.save()
+    _write_report(out, report, partial=partial, notes=notes)
+    log(f"{'PARTIAL ' if partial else ''}report: {report} (+ {report.with_suffix('.json').name}); "
+         f"{time.monotonic() - start:.0f} s this invocation")
+    return load_results(out)
+
+
+def _warn_if_busy() -> None:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
     if load > 1 and torch.get_num_threads() > 1:
         log(f"warning: the machine is busy (load average {load:.1f}); with {torch.get_num_threads()} torch threads "
              "per process an oversubscribed CPU slows training and evaluation several-fold: consider --threads 1")
+
+
+class _StudyLog:
+    """``study.json``: the settings, the variants and one record per invocation (command, machine, seconds),
+    rewritten whenever something finishes, so a killed study keeps what it knew."""
+
+    def __init__(self, path: Path, settings: StudySettings, command: str | None, start: float) -> None:
+        self.path, self.start = path, start
+        self.meta = json.loads(path.read_text()) if path.exists() else {"invocations": []}
+        settings_now = _settings_dict(settings, ignore_budget=True)
+        if self.meta.get("settings") and self.meta["settings"] != settings_now:
+            log("warning: this folder was started with other settings; finished variants keep theirs")
+        self.invocation = {"command": command or " ".join(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
+                           "machine": machine_info(), "seconds": None}
+        self.meta.update(settings=settings_now, preset=settings.preset, quick=settings.quick,
+                         variants=[v.name for v in settings.selected()])
+        self.meta["invocations"].append(self.invocation)
+        write_json(path, self.meta)
+
+    def __setitem__(self, key: str, value: Any) -> None:
+        self.meta[key] = value
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self.meta.get(key, default)
+
+    def save(self) -> None:
+        self.invocation["seconds"] = time.monotonic() - self.start
+        write_json(self.path, self.meta)
+
+
+def _prepare(settings: StudySettings, out: Path, meta: _StudyLog) -> dict[str, list]:
+    """The expert data (collected or continued), the fixed test windows, and the shared perception."""
     base = settings.base_config()
-    variants = settings.selected()
-    meta_path = out / "study.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.exists() else {"invocations": []}
-    if meta.get("settings") and meta["settings"] != _settings_dict(settings, ignore_budget=True):
-        log("warning: this folder was started with other settings; finished variants keep theirs")
-    invocation = {"command": command or " ".join(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
-                  "machine": machine_info(), "seconds": None}
-    meta.update(settings=_settings_dict(settings, ignore_budget=True), preset=settings.preset, quick=settings.quick,
-                variants=[v.name for v in variants])
-    meta["invocations"].append(invocation)
-    write_json(meta_path, meta)
-    notes: list[str] = []
-
-    def save_meta() -> None:
-        invocation["seconds"] = time.monotonic() - start
-        write_json(meta_path, meta)
-
-    log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
     log("collecting expert data (train seeds from {0}, test seeds from {1})".format(
         settings.seed, settings.seed + TEST_SEED_OFFSET))
     data_start = time.monotonic()
@@ -353,13 +386,19 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
     meta["data_seconds"] = meta.get("data_seconds") or time.monotonic() - data_start
     batches = fixed_test_windows(out / "data", base, settings)
     meta["test_windows"] = {s: sum(b.shape[0] for b in bs) for s, bs in batches.items()}
-    save_meta()
+    meta.save()
     if base.train.pretrain_steps and not (out / "perception").exists():
         log(f"pre-training the perception once for every variant ({base.train.pretrain_steps} steps)")
     shared_perception(settings, data_root=out / "data", out=out)
+    return batches
 
-    spent = time.monotonic() - start
-    deadline = None if settings.time_budget_s is None else time.time() + settings.time_budget_s - spent
+
+def _train_variants(settings: StudySettings, out: Path, variants: list[Variant], batches: dict[str, list],
+                    deadline: float | None, *, meta: _StudyLog, notes: list[str], report: Path) -> bool:
+    """Train and evaluate every variant not done yet, ``settings.jobs`` at a time, the report rewritten after
+    each; whether any was cut, failed or left out by the time budget (the study is then partial)."""
+    from pfp_rl.study.outputs import m_perception_of
+
     todo = []
     for i, variant in enumerate(variants, 1):
         if (out / "runs" / variant.name / "done.json").exists():
@@ -369,7 +408,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
     partial = False
     finished_times: list[float] = []
 
-    def finished(name: str, status: str, record: dict | None, seconds: float) -> None:
+    def finished(name: str, status: str, record: dict | None) -> None:
         nonlocal partial
         if status != "done":
             partial = True
@@ -386,53 +425,47 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         log(f"{name}: done in {seconds:.0f} s (train {record['seconds']['train']:.0f} s, eval "
              f"{record['seconds']['eval']:.0f} s); M_perception {'-' if m is None else f'{m:+.1f}%'}; "
              f"{remaining} to go, ~{eta / 60:.0f} min")
-        save_meta()
+        meta.save()
         _write_report(out, report, partial=True, notes=notes)
 
     if settings.jobs == 1:
         for variant in todo:
             log(f"{variant.name}: training {settings.steps} steps, then evaluating")
-            v_start = time.monotonic()
             name, status, record = _variant_job(variant.name, settings, str(out), deadline, batches)
-            finished(name, status, record, time.monotonic() - v_start)
+            finished(name, status, record)
             if status in ("budget", "cut"):
                 break
-    else:
-        import concurrent.futures
-        import multiprocessing
+        return partial
+    import concurrent.futures
+    import multiprocessing
 
-        log(f"{len(todo)} variants to train, {settings.jobs} at a time ({settings.threads or 1} torch thread(s) each)")
-        pool = concurrent.futures.ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
-        with pool:
-            started = {}
-            for variant in todo:
-                future = pool.submit(_variant_job, variant.name, settings, str(out), deadline, None)
-                started[future] = time.monotonic()
-            for future in concurrent.futures.as_completed(started):
-                name, status, record = future.result()
-                finished(name, status, record, time.monotonic() - started[future])
+    log(f"{len(todo)} variants to train, {settings.jobs} at a time ({settings.threads or 1} torch thread(s) each)")
+    pool = concurrent.futures.ProcessPoolExecutor(settings.jobs, mp_context=multiprocessing.get_context("spawn"))
+    with pool:
+        futures = [pool.submit(_variant_job, variant.name, settings, str(out), deadline, None) for variant in todo]
+        for future in concurrent.futures.as_completed(futures):
+            finished(*future.result())
+    return partial
 
-    done = load_results(out)["variants"]
-    missing = [v.name for v in variants if v.name not in done]
-    if not partial and not missing:
-        try:
-            run_driving(settings, out, done)
-        except Exception as err:  # noqa: BLE001 - keep the tables even if driving breaks
-            notes.append(f"Closed-loop driving failed: {type(err).__name__}: {err}")
-            log(notes[-1])
-        try:
-            meta["figures"] = make_figures(report.parent, done, batches)
-        except Exception as err:  # noqa: BLE001
-            notes.append(f"Figures failed: {type(err).__name__}: {err}")
-            log(notes[-1])
-        if settings.ship_default:
-            meta["shipped"] = ship_checkpoints(done)
-    partial = partial or bool(missing)
-    save_meta()
-    _write_report(out, report, partial=partial, notes=notes)
-    log(f"{'PARTIAL ' if partial else ''}report: {report} (+ {report.with_suffix('.json').name}); "
-         f"{time.monotonic() - start:.0f} s this invocation")
-    return load_results(out)
+
+def _after_the_tables(settings: StudySettings, out: Path, report: Path, done: dict, batches: dict[str, list], *,
+                      meta: _StudyLog, notes: list[str]) -> None:
+    """Once every variant is done: closed-loop driving, the figures, and (``ship_default``) the shipped
+    checkpoints. A failure of driving or figures is a note in the report, not a lost study."""
+    from pfp_rl.study.outputs import make_figures, run_driving, ship_checkpoints
+
+    try:
+        run_driving(settings, out, done)
+    except Exception as err:  # noqa: BLE001 - keep the tables even if driving breaks
+        notes.append(f"Closed-loop driving failed: {type(err).__name__}: {err}")
+        log(notes[-1])
+    try:
+        meta["figures"] = make_figures(report.parent, done, batches)
+    except Exception as err:  # noqa: BLE001
+        notes.append(f"Figures failed: {type(err).__name__}: {err}")
+        log(notes[-1])
+    if settings.ship_default:
+        meta["shipped"] = ship_checkpoints(done)
 
 
 def _settings_dict(settings: StudySettings, *, ignore_budget: bool) -> dict[str, Any]:

@@ -128,7 +128,17 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
     variants = results["variants"]
     table1 = [_perception_row(n, "", _baseline(variants, n), PAPER_TABLE1.get(n)) for n in BASELINE_ROWS]
     table1 += [_perception_row(n, g, _perception(variants.get(n)), PAPER_TABLE1.get(n)) for g, n in _table1_names()]
+    sampling, table2, table4 = _sampling_rows(variants), _table2_rows(variants), _table4_rows(variants)
+    ablations, collapse = _ablation_rows(variants), _collapse_rows(variants)
+    entropy = [row for name, record in variants.items() if (row := _entropy_row(name, record))]
+    return {"table1": table1, "table1_sampling": sampling, "table2": table2, "table4": table4,
+            "ablations": ablations, "entropy": entropy, "latent_collapse": collapse,
+            "driving": _driving_rows(results.get("drive", {})),
+            "claims": _claims(table1, table2, table4, ablations, entropy) + _collapse_checks(sampling, collapse)}
 
+
+def _sampling_rows(variants: dict[str, Any]) -> list[dict[str, Any]]:
+    """M_perception of each probabilistic model by how the latent is chosen."""
     sampling = []
     for model in COMPARED_MODELS:
         name = f"{model}-prob"
@@ -140,7 +150,11 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
                 row[method.replace(f"_{n}", "_n")] = record["eval"]["perception"][method]["mean"]["m_perception"]
             row["num_samples"] = n
         sampling.append(row)
+    return sampling
 
+
+def _table2_rows(variants: dict[str, Any]) -> list[dict[str, Any]]:
+    """Table 2: the DDM of each probabilistic model beside the paper's."""
     table2 = []
     for model in COMPARED_MODELS:
         name = f"{model}-prob"
@@ -148,7 +162,11 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
         mean = record["eval"]["diversity"]["mean"] if record else {}
         table2.append({"variant": name, "label": _label(name), **{t: mean.get(t) for t in PERCEPTION_TASKS},
                        "paper": dict(zip(("depth", "flow", "segmentation"), PAPER_TABLE2[name]))})
+    return table2
 
+
+def _table4_rows(variants: dict[str, Any]) -> list[dict[str, Any]]:
+    """Table 4: open-loop control errors at the present frame (and per extrapolated step)."""
     table4 = []
     for group, name in [("", "static"), ("", "control_only")] + _table1_names()[1:]:
         record = variants.get(name)
@@ -161,7 +179,11 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
                        "steering_per_step": control["steering"] if control else None,
                        "speed_per_step": control["speed"] if control else None,
                        "paper": dict(zip(("m_perception", "steering", "speed"), paper))})
+    return table4
 
+
+def _ablation_rows(variants: dict[str, Any]) -> list[dict[str, Any]]:
+    """Appendix A.3: IoU at the middle and last future step of each Temporal Block ablation."""
     ablations = []
     n_f = None
     for name in (*BASELINE_ROWS[:2], "ablation-i", "ablation-ii", "ablation-iii", "ablation-iv", "temporal_block-prob"):
@@ -176,9 +198,11 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
                           "iou_end": scores["segmentation"][steps[1] - 1] if scores else None,
                           "m_perception": scores["mean"]["m_perception"] if scores else None,
                           "paper": dict(zip(("iou_5", "iou_10"), PAPER_ABLATIONS.get(name, (None, None))))})
+    return ablations
 
-    entropy = [row for name, record in variants.items() if (row := _entropy_row(name, record))]
 
+def _collapse_rows(variants: dict[str, Any]) -> list[dict[str, Any]]:
+    """The latent-collapse diagnostics of each probabilistic variant."""
     collapse = []
     for name, record in variants.items():
         if not record["config"]["distribution"]["probabilistic"]:
@@ -191,19 +215,20 @@ def build_tables(results: dict[str, Any]) -> dict[str, Any]:
                          "train_present_sigma": (record["train"].get("losses") or {}).get("present_sigma"),
                          "train_future_sigma": (record["train"].get("losses") or {}).get("future_sigma"),
                          "ddm_segmentation": div.get("segmentation")})
+    return collapse
 
+
+def _driving_rows(drive: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per policy and scenario of the closed-loop runs."""
     driving = []
     for policy in ("expert", "imitation", "plan"):
-        entry = results.get("drive", {}).get(policy)
+        entry = drive.get(policy)
         if not entry:
             continue
         for scenario, value in entry["scenarios"].items():
             driving.append({"policy": policy, "variant": entry.get("variant"), "scenario": scenario,
                             **value["summary"]})
-
-    return {"table1": table1, "table1_sampling": sampling, "table2": table2, "table4": table4,
-            "ablations": ablations, "entropy": entropy, "latent_collapse": collapse, "driving": driving,
-            "claims": _claims(table1, table2, table4, ablations, entropy) + _collapse_checks(sampling, collapse)}
+    return driving
 
 
 COLLAPSE_DIVERSITY = 0.01
@@ -232,6 +257,8 @@ def _collapse_checks(sampling: list[dict], collapse: list[dict]) -> list[dict[st
 
 def _claims(table1, table2, table4, ablations, entropy) -> list[dict[str, Any]]:
     """The paper's qualitative claims, each checked on our numbers (None: not enough finished)."""
+    # Long on purpose: one short block per claim of the paper, in the order of the report's table, each
+    # reading only the rows it names; split up, the claims would no longer read as the list they are.
     rows = {r["variant"]: r for r in table1}
     m = {k: r["m_perception"] for k, r in rows.items() if r["m_perception"] is not None}
     claims = []

@@ -257,76 +257,118 @@ def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_
     return sample, eval_batches
 
 
+def _model_to_train(config: PFPConfig, info: DistInfo, ckpt_path: Path, *, resume: bool
+                    ) -> tuple[PFPModel, dict | None]:
+    """The model, with the checkpoint's weights when resuming (and that checkpoint's payload, else None)."""
+    if info.distributed:
+        torch.set_num_threads(max(1, torch.get_num_threads() // info.world_size))
+    torch.manual_seed(config.train.seed)  # identical initial weights on every rank
+    model = build_model(config, latent_source="present").to(info.device)
+    if not resume:
+        if ckpt_path.exists():
+            raise CheckpointError(f"{str(ckpt_path.parents[1])!r} already holds a run ({ckpt_path}); pass --resume to "
+                                  f"continue it or choose another --out folder.")
+        return model, None
+    payload = load_checkpoint(ckpt_path, map_location=info.device)
+    check_same_config(checkpoint_config(payload, source=str(ckpt_path)), config, source=str(ckpt_path))
+    load_state(model, payload["model"], source=str(ckpt_path))
+    if payload["extra"].get("perception_frozen"):
+        model.freeze_perception()
+    return model, payload
+
+
+def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, payload: dict | None, *, sample,
+                       eval_batches, loggers: _Loggers, perception_from, progress: bool, ckpt_path: Path) -> bool:
+    """Whether the perception is frozen: a resumed run's as it was, one loaded from ``perception_from``, or
+    one pre-trained here (``config.train.pretrain_steps`` > 0) and saved beside the checkpoints."""
+    tc = config.train
+    if payload is not None:
+        return bool(payload["extra"].get("perception_frozen"))
+    if perception_from is not None:
+        load_perception(model, perception_from)
+        return True
+    if tc.pretrain_steps == 0:
+        return False
+    bar = tqdm(total=tc.pretrain_steps, desc="pretrain perception", disable=not (progress and info.is_main))
+
+    def on_step(step: int, losses: dict[str, float]) -> None:
+        bar.update(1)
+        bar.set_postfix({k.removeprefix("pretrain_"): f"{v:.3f}" for k, v in losses.items()})
+        if step % tc.log_every == 0 or "pretrain_miou" in losses:
+            loggers.log("pretrain", losses, step)
+
+    _reseed(step_seed(tc.seed, info.rank, 0, phase=1))
+    # Every rank pre-trains on its own batches; rank 0's weights are then broadcast.
+    pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.lr, grad_clip=tc.grad_clip,
+                        device=info.device, callback=on_step, eval_batches=eval_batches if info.is_main else None,
+                        eval_every=tc.eval_every)
+    bar.close()
+    if info.distributed:
+        import torch.distributed as dist
+
+        for part in model.pretrained_parts().values():
+            for tensor in part.state_dict().values():
+                dist.broadcast(tensor, src=0)
+    if info.is_main:
+        save_perception(ckpt_path.with_name(PERCEPTION_CHECKPOINT), model, pretrain_steps=tc.pretrain_steps)
+    return True
+
+
+def _optimizer(model: PFPModel, payload: dict | None, *, lr: float, ckpt_path: Path
+               ) -> tuple[list[torch.nn.Parameter], torch.optim.Optimizer, int]:
+    """Adam on the trainable parameters, and the step to start from (a resumed run's state and RNG restored)."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=lr)
+    if payload is None:
+        return params, optimizer, 0
+    if payload["optimizer"] is None:
+        raise CheckpointError(f"{ckpt_path} holds no optimiser state, so training cannot resume from it.")
+    optimizer.load_state_dict(payload["optimizer"])
+    if payload["rng"] is not None:
+        set_rng_state(payload["rng"])
+    return params, optimizer, int(payload["step"])
+
+
+def _optimise(train_loss, batch: TensorDictBase, optimizer: torch.optim.Optimizer, params: list, *, grad_clip: float,
+              info: DistInfo, step: int, ckpt_path: Path) -> dict[str, float]:
+    """One clipped Adam step on ``batch``; its losses and gradient norm. A non-finite loss or gradient on any
+    rank stops the run (:class:`TrainingDiverged`), the last good checkpoint kept."""
+    terms = train_loss(batch)
+    total = sum(terms[name] for name in LOSS_NAMES)
+    if any_rank(not bool(torch.isfinite(total)), info):
+        _diverged(f"The training loss became non-finite at step {step + 1}: "
+                  + ", ".join(f"{n}={terms[n].item():.4g}" for n in LOSS_NAMES), ckpt_path)
+    optimizer.zero_grad(set_to_none=True)
+    total.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    if any_rank(not bool(torch.isfinite(grad_norm)), info):
+        _diverged(f"The gradient norm became {float(grad_norm)} at step {step + 1} (loss {float(total):.4g})",
+                  ckpt_path)
+    optimizer.step()
+    return {**{name: terms[name].item() for name in LOSS_NAMES}, "loss": total.item(), "grad_norm": float(grad_norm)}
+
+
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
            eval_sequences: int, compile: bool, perception_from) -> TrainResult:
     tc, device, main = config.train, info.device, info.is_main
     ckpt_path = out / "checkpoints" / "latest.pt"
-    if info.distributed:
-        torch.set_num_threads(max(1, torch.get_num_threads() // info.world_size))
-    torch.manual_seed(tc.seed)  # identical initial weights on every rank
-    model = build_model(config, latent_source="present").to(device)
-    payload = None
-    if resume:
-        payload = load_checkpoint(ckpt_path, map_location=device)
-        check_same_config(checkpoint_config(payload, source=str(ckpt_path)), config, source=str(ckpt_path))
-        load_state(model, payload["model"], source=str(ckpt_path))
-        if payload["extra"].get("perception_frozen"):
-            model.freeze_perception()
-    elif ckpt_path.exists():
-        raise CheckpointError(f"{str(out)!r} already holds a run ({ckpt_path}); pass --resume to continue it or "
-                              f"choose another --out folder.")
+    model, payload = _model_to_train(config, info, ckpt_path, resume=resume)
     sample, eval_batches = _open_data(config, info, data, eval_data, sample, eval_batches, eval_sequences)
     if main:
         out.mkdir(parents=True, exist_ok=True)
         (out / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
-    if main and payload is not None:
-        _trim_logs(out, int(payload["step"]))
+        if payload is not None:
+            _trim_logs(out, int(payload["step"]))
     loggers = _Loggers(out, enabled=main, tensorboard=tensorboard)
     start = time.monotonic()
-
-    frozen = bool(payload and payload["extra"].get("perception_frozen"))
-    if perception_from is not None and payload is None:
-        load_perception(model, perception_from)
-        frozen = True
-    elif tc.pretrain_steps > 0 and payload is None:
-        bar = tqdm(total=tc.pretrain_steps, desc="pretrain perception", disable=not (progress and main))
-
-        def on_step(step: int, losses: dict[str, float]) -> None:
-            bar.update(1)
-            bar.set_postfix({k.removeprefix("pretrain_"): f"{v:.3f}" for k, v in losses.items()})
-            if step % tc.log_every == 0 or "pretrain_miou" in losses:
-                loggers.log("pretrain", losses, step)
-
-        _reseed(step_seed(tc.seed, info.rank, 0, phase=1))
-        # Every rank pre-trains on its own batches; rank 0's weights are then broadcast.
-        pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.lr, grad_clip=tc.grad_clip,
-                            device=device, callback=on_step, eval_batches=eval_batches if main else None,
-                            eval_every=tc.eval_every)
-        bar.close()
-        if info.distributed:
-            import torch.distributed as dist
-
-            for part in model.pretrained_parts().values():
-                for tensor in part.state_dict().values():
-                    dist.broadcast(tensor, src=0)
-        frozen = True
-        if main:
-            save_perception(ckpt_path.with_name(PERCEPTION_CHECKPOINT), model, pretrain_steps=tc.pretrain_steps)
-
+    frozen = _frozen_perception(model, config, info, payload, sample=sample, eval_batches=eval_batches,
+                                loggers=loggers, perception_from=perception_from, progress=progress,
+                                ckpt_path=ckpt_path)
     if compile:
         compile_model(model)
     loss_fn = PFPLoss.from_config(model, config).to(device)
-    params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=tc.lr)
-    step = 0
-    if payload is not None:
-        if payload["optimizer"] is None:
-            raise CheckpointError(f"{ckpt_path} holds no optimiser state, so training cannot resume from it.")
-        optimizer.load_state_dict(payload["optimizer"])
-        step = int(payload["step"])
-        if payload["rng"] is not None:
-            set_rng_state(payload["rng"])
+    params, optimizer, step = _optimizer(model, payload, lr=tc.lr, ckpt_path=ckpt_path)
     train_loss = loss_fn
     if info.distributed:
         from torch.nn.parallel import DistributedDataParallel
@@ -351,28 +393,12 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
             stopped = "time_budget"
             break
         _reseed(step_seed(tc.seed, info.rank, step))
-        batch = sample().to(device)
-        terms = train_loss(batch)
-        total = sum(terms[name] for name in LOSS_NAMES)
-        if any_rank(not bool(torch.isfinite(total)), info):
-            _diverged(f"The training loss became non-finite at step {step + 1}: "
-                      + ", ".join(f"{n}={terms[n].item():.4g}" for n in LOSS_NAMES), ckpt_path)
-        optimizer.zero_grad(set_to_none=True)
-        total.backward()
-        grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
-        if any_rank(not bool(torch.isfinite(grad_norm)), info):
-            _diverged(f"The gradient norm became {float(grad_norm)} at step {step + 1} (loss {float(total):.4g})",
-                      ckpt_path)
-        optimizer.step()
+        losses = _optimise(train_loss, sample().to(device), optimizer, params, grad_clip=tc.grad_clip, info=info,
+                           step=step, ckpt_path=ckpt_path)
         step += 1
-        losses = {name: terms[name].item() for name in LOSS_NAMES}
-        losses["loss"] = total.item()
-        losses["grad_norm"] = float(grad_norm)
         losses.update(probe.values)
         bar.update(1)
-        bar.set_postfix({"loss": f"{losses['loss']:.3f}", "seg": f"{losses['loss_segmentation']:.3f}",
-                         "depth": f"{losses['loss_depth']:.3f}", "kl": f"{losses['loss_kl']:.4f}",
-                         **({"sigma": f"{losses['present_sigma']:.3f}"} if "present_sigma" in losses else {})})
+        bar.set_postfix(_postfix(losses))
         if step % tc.log_every == 0:
             loggers.log("train", losses, step)
         if step % tc.eval_every == 0 and main:
@@ -385,12 +411,28 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     if main and (not evaluation or step % tc.eval_every):
         evaluation = evaluate_losses(loss_fn, model, eval_batches, device)
         loggers.log("eval", evaluation, step)
+    return _summary(model, info, out, step=step, stopped=stopped, losses=losses, evaluation=evaluation,
+                    seconds=time.monotonic() - start)
+
+
+def _postfix(losses: dict[str, float]) -> dict[str, str]:
+    """What the progress bar shows of a step's losses."""
+    shown = {"loss": f"{losses['loss']:.3f}", "seg": f"{losses['loss_segmentation']:.3f}",
+             "depth": f"{losses['loss_depth']:.3f}", "kl": f"{losses['loss_kl']:.4f}"}
+    if "present_sigma" in losses:
+        shown["sigma"] = f"{losses['present_sigma']:.3f}"
+    return shown
+
+
+def _summary(model: PFPModel, info: DistInfo, out: Path, *, step: int, stopped: str, losses: dict[str, float],
+             evaluation: dict[str, float], seconds: float) -> TrainResult:
+    """The run's result, written to ``out/train_summary.json``; warns if the ranks' weights differ."""
     digests = gather_digests(model, info)
-    if main and len(set(digests)) > 1:
+    if info.is_main and len(set(digests)) > 1:
         print(f"pfp_rl.train: warning: the ranks ended with different weights: {digests}")
-    result = TrainResult(step=step, checkpoint=str(ckpt_path), stopped=stopped, losses=losses, eval=evaluation,
-                         seconds=time.monotonic() - start, rank_digests=digests)
-    if main:
+    result = TrainResult(step=step, checkpoint=str(out / "checkpoints" / "latest.pt"), stopped=stopped, losses=losses,
+                         eval=evaluation, seconds=seconds, rank_digests=digests)
+    if info.is_main:
         (out / "train_summary.json").write_text(json.dumps(asdict(result), indent=2))
     return result
 

@@ -15,7 +15,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import EGO, OFF_ROAD, ROAD, VEHICLE, BEVSpec
-from pfp_rl.envs.scene_reward import SceneReward, ego_ring_mask
+from pfp_rl.envs.scene_reward import RewardWeights, SceneReward, ego_ring_mask
 from pfp_rl.envs.world_model import PFPWorldModelEnv
 from pfp_rl.models import build_model
 
@@ -175,8 +175,8 @@ def test_a_longer_context_uses_its_last_frames(model):
 def test_scene_reward_on_hand_made_scenes():
     spec = BEVSpec(image_size=(32, 32), metres_per_pixel=1.0)
     ring = ego_ring_mask(spec)
-    reward = SceneReward(ring, metres_per_pixel=0.5, progress_weight=1.0, collision_weight=10.0,
-                         off_road_weight=2.0, collision_threshold=0.5)
+    reward = SceneReward(ring, metres_per_pixel=0.5,
+                         weights=RewardWeights(progress=1.0, collision=10.0, off_road=2.0, collision_threshold=0.5))
     sure = lambda cls: torch.nn.functional.one_hot(torch.full((32, 32), cls), 6).permute(2, 0, 1).float() * 50  # noqa: E731
     flow = torch.zeros(2, 32, 32)
     flow[1] = 4.0  # the static world moves 4 px down: the ego advanced 4 px = 2 m
@@ -263,3 +263,10 @@ def test_an_action_of_the_wrong_shape_says_which_shape(model):
     state = env.reset(_context(2))
     with pytest.raises(ValueError, match=r"\[\*batch, 2\] = \[2, 2\].*got \[2\]"):
         env.step(state.clone().set(keys.ACTION, torch.zeros(2)))
+
+
+@pytest.mark.parametrize("change, match", [(dict(collision=-1.0), "must be >= 0"),
+                                           (dict(collision_threshold=1.5), "collision_threshold")])
+def test_bad_reward_weights_are_refused_naming_the_field(change, match):
+    with pytest.raises(ValueError, match=match):
+        RewardWeights(**change)
