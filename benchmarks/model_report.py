@@ -48,7 +48,7 @@ def horizons_of(future_frames: int) -> tuple[int, ...]:
 @torch.no_grad()
 def per_class_iou(model, batches, horizons: tuple[int, ...]) -> dict[str, dict[int, list[float]]]:
     """Per-class IoU of one present-distribution sample and of Repeat frame at the given horizons."""
-    t, n_f, k = model.config.data.present_index, model.config.data.future_frames, model.config.data.num_classes
+    t, n_f, k = model.io.data.present_index, model.io.data.future_frames, model.io.data.num_classes
     present = model.with_latent_source("present").eval()
     preds, reps, targets = [], [], []
     for batch in batches:
@@ -107,7 +107,7 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     model = load_model(args.checkpoint)
-    horizons = horizons_of(model.config.data.future_frames)
+    horizons = horizons_of(model.io.data.future_frames)
     lines = [f"# The shipped model on held-out data: `{args.checkpoint}`", "",
              f"Written by `python benchmarks/model_report.py --data {' '.join(args.data)} --sequences "
              f"{args.sequences} --out {args.out}`. Cells: segmentation mIoU (↑) / depth SILog (↓) / flow EPE px (↓).", ""]

@@ -73,7 +73,7 @@ def main(argv: list[str] | None = None) -> tuple[float, float]:
     model.requires_grad_(False)
     head = model.parts["control"]
     head.requires_grad_(True).train()  # the world model stays in eval mode: its BatchNorm statistics are kept
-    cfg = model.config.data
+    cfg = model.io.data
     length = cfg.present_index + cfg.control_horizon  # T + N_c - 1 frames: what the control loss reads
     buffer = sequence_buffer(args.data, sequence_length=length, batch_size=args.batch_size)
     loss_fn = imitation_loss(model)

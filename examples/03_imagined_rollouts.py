@@ -38,7 +38,7 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
     args = parser.parse_args(argv)
 
     model = load_model(args.checkpoint).eval()
-    data = model.config.data
+    data = model.io.data
     steps = args.steps or data.future_frames
 
     env = make_highway_env(args.scenario, image_size=data.image_size, expert=True, seed=args.seed)

@@ -52,7 +52,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 
     torch.manual_seed(args.seed)  # CEM samples its candidates
     model = load_model(args.checkpoint or default_checkpoint("planner"))
-    data = model.config.data
+    data = model.io.data
     env = with_init_tracker(make_highway_env(args.scenario, image_size=data.image_size, frame_rate=data.frame_rate,
                                              seed=args.seed, command="straight"))
     world = PFPWorldModelEnv(model, reward=SceneReward.from_bev_spec(env.base_env.session.spec),

@@ -199,7 +199,7 @@ def train(
             grad clip, pre-training steps, eval / checkpoint / log intervals, seed).
         sample: a batch source (returns ``[B]`` batches of ``S = T + N_f`` frames). Give this, or
             ``data``: one or more dataset folders written by ``pfp-rl collect``, each rank reading
-            them with its own balanced sequence sampler (:mod:`pfp_rl.data.sources`).
+            them with its own balanced :class:`~pfp_rl.data.sampling.SequenceSampler`).
         eval_batches: held-out batches for the periodic evaluation; or ``eval_data`` (a buffer
             folder); with neither, batches held out from ``data`` (or drawn once from ``sample``).
         out: the run folder.

@@ -59,7 +59,7 @@ def single_frame_iou(model: PFPModel, heads: SingleFrameHeads, batches: list[Ten
     Returns:
         (per-class IoU [K], mIoU over the classes present)
     """
-    encoder, k = model.parts["perception"], model.config.data.num_classes
+    encoder, k = model.parts["perception"], model.io.data.num_classes
     was_training = (encoder.training, heads.training)
     encoder.eval()
     heads.eval()
