@@ -45,6 +45,8 @@ def add_parser(subparsers) -> None:
                    help="with --dagger: frames the policy drives before each take-over, uniform in [LO, HI]")
     p.add_argument("--expert-frames", type=positive_int, default=10,
                    help="with --dagger: frames the expert drives per take-over (default 10)")
+    p.add_argument("--takeover-near", type=positive_float, default=None, metavar="METRES",
+                   help="with --dagger: the expert also takes over when another vehicle comes this close")
     add_threads_argument(p, help="torch threads of this process (default: torch's; 0 = torch's default); each "
                                  "episode itself runs on one thread, --workers of them side by side")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -60,7 +62,8 @@ def run(args: argparse.Namespace) -> int:
     writable_folder(args.out, "--out")
     start = time.perf_counter()
     dagger = None if args.dagger is None else DaggerSettings(
-        args.dagger, policy_frames=tuple(args.policy_frames), expert_frames=args.expert_frames)
+        args.dagger, policy_frames=tuple(args.policy_frames), expert_frames=args.expert_frames,
+        takeover_radius=args.takeover_near)
     _, manifest = collect_expert_data(
         args.out, args.scenario, args.episodes, seed=args.seed, image_size=args.resolution,
         metres_per_pixel=args.metres_per_pixel, frame_rate=args.frame_rate, duration=args.duration,

@@ -187,6 +187,13 @@ class DrivingSession:
     def ego(self):
         return self.env.unwrapped.vehicle
 
+    def nearest_vehicle(self) -> float:
+        """Metres from the ego's centre to the nearest other vehicle's (inf when there is none)."""
+        ego = self.ego
+        others = [v for v in self.env.unwrapped.road.vehicles if v is not ego]
+        return min((float(np.linalg.norm(np.asarray(v.position) - np.asarray(ego.position))) for v in others),
+                   default=float("inf"))
+
     def reset(self, seed: int) -> dict:
         """Start an episode; the returned record is frame 0 (flow still unknown)."""
         self.env.reset(seed=int(seed))

@@ -7,7 +7,8 @@ Imitation Learning to No-Regret Online Learning*, 2011). highway-env's expert ca
 state, so it can label the policy's. Each episode alternates:
 
 1. the policy (:class:`~pfp_rl.policies.ImitationPolicy` of a checkpoint) drives for a random
-   ``policy_frames`` frames, and its errors accumulate;
+   ``policy_frames`` frames, and its errors accumulate (with ``takeover_radius``, only until another
+   vehicle comes that close);
 2. the expert takes over where the ego is (:meth:`~pfp_rl.envs.scenarios.DrivingSession.hand_over`)
    for ``expert_frames`` frames, with the episode's command and route;
 
@@ -50,11 +51,14 @@ class DaggerSettings:
         policy_frames: (lo, hi): the policy drives a uniform number of frames in [lo, hi] before each
             take-over.
         expert_frames: frames the expert drives per take-over; at least N_c (one control target).
+        takeover_radius: metres; when set, the expert also takes over as soon as another vehicle comes this
+            close to the policy-driven ego, so its labels cover the states where the policy has to yield.
     """
 
     checkpoint: str
     policy_frames: tuple[int, int] = (3, 15)
     expert_frames: int = 10
+    takeover_radius: float | None = None
 
     def __post_init__(self) -> None:
         lo, hi = self.policy_frames
@@ -62,6 +66,8 @@ class DaggerSettings:
             raise ValueError(f"policy_frames must be (lo, hi) with 1 <= lo <= hi, got {self.policy_frames!r}.")
         if not isinstance(self.expert_frames, int) or self.expert_frames < 1:
             raise ValueError(f"expert_frames must be a positive int, got {self.expert_frames!r}.")
+        if self.takeover_radius is not None and not self.takeover_radius > 0:
+            raise ValueError(f"takeover_radius must be > 0 metres (or None), got {self.takeover_radius!r}.")
 
     def check(self, image_size: tuple[int, int], frame_rate: int, data: DataConfig | None = None) -> int:
         """Check the policy sees ``image_size`` pixels at ``frame_rate``; returns its past frames T. ``data``
@@ -79,8 +85,11 @@ class DaggerSettings:
 
     def manifest(self) -> dict:
         """What a dataset's manifest records of these settings."""
-        return {"checkpoint": str(self.checkpoint), "policy_frames": list(self.policy_frames),
-                "expert_frames": self.expert_frames}
+        recorded = {"checkpoint": str(self.checkpoint), "policy_frames": list(self.policy_frames),
+                    "expert_frames": self.expert_frames}
+        if self.takeover_radius is not None:  # absent otherwise: datasets collected before it still append
+            recorded["takeover_radius"] = self.takeover_radius
+        return recorded
 
 
 def frames_bound(settings: DaggerSettings, limit: int, past_frames: int) -> int:
@@ -157,7 +166,9 @@ def collect_dagger_episode(scenario: str, seed: int, *, settings: DaggerSettings
             break
         td = step_mdp(td)
         countdown -= 1
-        if countdown == 0:
+        near = (settings.takeover_radius is not None and not session.expert
+                and session.nearest_vehicle() < settings.takeover_radius)
+        if countdown == 0 or near:
             session.hand_over(not session.expert)
             countdown = settings.expert_frames if session.expert else int(rng.integers(lo, hi + 1))
     env.close()

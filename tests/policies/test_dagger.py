@@ -79,6 +79,38 @@ def test_hand_over_keeps_the_ego_state_and_the_route():
     assert session.expert is False and isinstance(session.ego, RecordedVehicle)
 
 
+def test_nearest_vehicle_is_the_distance_to_the_closest_other_vehicle():
+    session = DrivingSession("intersection", BEVSpec((16, 16), 0.75), expert=False, command="left")
+    session.reset(0)
+    road, ego = session.env.unwrapped.road, session.ego
+    others = [v for v in road.vehicles if v is not ego]
+    assert others, "the intersection has traffic at reset"
+    expected = min(np.hypot(*(np.asarray(v.position) - ego.position)) for v in others)
+    assert session.nearest_vehicle() == pytest.approx(expected)
+    road.vehicles[:] = [ego]
+    assert session.nearest_vehicle() == float("inf")
+
+
+def test_takeover_radius_is_validated_and_recorded_only_when_set():
+    with pytest.raises(ValueError, match="takeover_radius"):
+        DaggerSettings("ckpt", takeover_radius=0.0)
+    assert "takeover_radius" not in DaggerSettings("ckpt").manifest()  # older datasets still append
+    assert DaggerSettings("ckpt", takeover_radius=15.0).manifest()["takeover_radius"] == 15.0
+
+
+def test_a_vehicle_within_the_takeover_radius_hands_the_ego_to_the_expert(checkpoint):
+    from pfp_rl.policies.dagger import collect_dagger_episode
+
+    def takeovers(radius):
+        settings = DaggerSettings(str(checkpoint), policy_frames=(12, 12), expert_frames=N_C + 1,
+                                  takeover_radius=radius)
+        return len(collect_dagger_episode("intersection", 3, settings=settings, image_size=SIZE, duration=8))
+
+    # 40 frames: with a radius no vehicle is ever outside, the policy drives one frame before each
+    # take-over instead of 12
+    assert takeovers(1e6) > takeovers(None) + 1
+
+
 def test_dagger_collection_stores_takeovers_with_expert_controls(dagger_data, checkpoint):
     buffer, manifest = load_expert_data(dagger_data)
     assert manifest["dagger"] == {"checkpoint": str(checkpoint), "policy_frames": [2, 4], "expert_frames": N_C + 1}
