@@ -311,9 +311,10 @@ def collect_until(path: str | os.PathLike, scenario: str, episodes: int, *, seed
     manifest.
     """
     path = Path(path)
-    have = read_manifest(path)["episodes"] if (path / MANIFEST).exists() else 0
+    manifest = read_manifest(path) if (path / MANIFEST).exists() else None
+    have = manifest["episodes"] if manifest else 0
     if have >= episodes:
-        return read_manifest(path)
+        return manifest
     return collect_expert_data(path, scenario, episodes - have, seed=None if have else seed, **collect_kwargs)[1]
 
 

@@ -14,11 +14,11 @@ Examples:
     >>> buffer, manifest = load_expert_data("data/intersection")        # doctest: +SKIP
     >>> batch = SequenceSampler(buffer, sequence_length=15, batch_size=8,
     ...                         present_index=4, balanced=True, seed=0).sample()  # doctest: +SKIP
+    >>> batch.batch_size, batch["pixels"].shape                          # doctest: +SKIP
+    (torch.Size([8]), torch.Size([8, 15, 3, 64, 64]))
     >>> SequenceSampler(["data/intersection", "data/roundabout"], sequence_length=15,
     ...                 batch_size=8, present_index=4)()["pixels"].shape   # doctest: +SKIP
     torch.Size([8, 15, 3, 64, 64])
-    >>> batch.batch_size, batch["pixels"].shape                          # doctest: +SKIP
-    (torch.Size([8]), torch.Size([8, 15, 3, 64, 64]))
 """
 from __future__ import annotations
 

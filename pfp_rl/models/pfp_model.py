@@ -109,7 +109,7 @@ class PFPModel(TensorDictSequential):
 
     @property
     def probabilistic(self) -> bool:
-        return self.config.distribution.probabilistic
+        return self.io.probabilistic
 
     @property
     def present_path(self) -> PresentAnchoredDecoders | None:

@@ -323,7 +323,7 @@ def run_study(settings: StudySettings, *, out: str | Path, report: str | Path | 
         torch.set_num_threads(settings.threads)
     _warn_if_busy()
     variants = settings.selected()
-    meta = _StudyLog(out / "study.json", settings, command, start)
+    meta = _StudyLog(out / "study.json", settings, variants, command, start)
     log(f"{len(variants)} variants, preset {settings.preset}, {settings.steps} steps each, out {out}")
     batches = _prepare(settings, out, meta)
     deadline = None if settings.time_budget_s is None else time.time() + settings.time_budget_s - (time.monotonic() - start)
@@ -348,32 +348,27 @@ def _warn_if_busy() -> None:
              "per process an oversubscribed CPU slows training and evaluation several-fold: consider --threads 1")
 
 
-class _StudyLog:
+class _StudyLog(dict):
     """``study.json``: the settings, the variants and one record per invocation (command, machine, seconds),
     rewritten whenever something finishes, so a killed study keeps what it knew."""
 
-    def __init__(self, path: Path, settings: StudySettings, command: str | None, start: float) -> None:
+    def __init__(self, path: Path, settings: StudySettings, variants: list[Variant], command: str | None,
+                 start: float) -> None:
+        super().__init__(json.loads(path.read_text()) if path.exists() else {"invocations": []})
         self.path, self.start = path, start
-        self.meta = json.loads(path.read_text()) if path.exists() else {"invocations": []}
         settings_now = _settings_dict(settings, ignore_budget=True)
-        if self.meta.get("settings") and self.meta["settings"] != settings_now:
+        if self.get("settings") and self["settings"] != settings_now:
             log("warning: this folder was started with other settings; finished variants keep theirs")
         self.invocation = {"command": command or " ".join(sys.argv), "started": time.strftime("%Y-%m-%dT%H:%M:%S"),
                            "machine": machine_info(), "seconds": None}
-        self.meta.update(settings=settings_now, preset=settings.preset, quick=settings.quick,
-                         variants=[v.name for v in settings.selected()])
-        self.meta["invocations"].append(self.invocation)
-        write_json(path, self.meta)
-
-    def __setitem__(self, key: str, value: Any) -> None:
-        self.meta[key] = value
-
-    def get(self, key: str, default: Any = None) -> Any:
-        return self.meta.get(key, default)
+        self.update(settings=settings_now, preset=settings.preset, quick=settings.quick,
+                    variants=[v.name for v in variants])
+        self["invocations"].append(self.invocation)
+        write_json(path, self)
 
     def save(self) -> None:
         self.invocation["seconds"] = time.monotonic() - self.start
-        write_json(self.path, self.meta)
+        write_json(self.path, self)
 
 
 def _prepare(settings: StudySettings, out: Path, meta: _StudyLog) -> dict[str, list]:
