@@ -43,7 +43,8 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
 
     env = make_highway_env(args.scenario, image_size=data.image_size, expert=True, seed=args.seed)
     past = env.rollout(data.past_frames, break_when_any_done=False)  # the context: T real frames
-    context = TensorDict({keys.PIXELS: past[keys.PIXELS]}).expand(args.samples)  # K copies, K latents
+    # the T real frames (and their speed and steering [T, 1], which an odometry model reads), K copies for K latents
+    context = TensorDict({key: past[key] for key in (keys.PIXELS, keys.SPEED, keys.STEERING)}).expand(args.samples)
 
     torch.manual_seed(args.seed)
     world = PFPWorldModelEnv(model, reward=SceneReward.from_bev_spec(env.session.spec))

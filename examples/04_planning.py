@@ -65,7 +65,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     def plan(td: TensorDict) -> TensorDict:
         pixels = history.update(td[keys.PIXELS], td["is_init"])  # [T, 3, H, W]
         with set_interaction_type(InteractionType.DETERMINISTIC):  # latent = present mean
-            state = world.reset(TensorDict({keys.PIXELS: pixels}))
+            # an odometry model also reads the present speed and steering, one value per context frame
+            odometry = {key: td[key].expand(data.past_frames, 1) for key in (keys.SPEED, keys.STEERING)}
+            state = world.reset(TensorDict({keys.PIXELS: pixels, **odometry}))
         return td.set(keys.ACTION, planner(state)[keys.ACTION])
 
     results, camera = [], []

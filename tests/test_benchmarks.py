@@ -155,3 +155,22 @@ def test_encode_context_is_the_latent_free_part_of_a_call():
     for key in (keys.FEATURES, keys.DYNAMICS, keys.PRESENT_LOC, keys.PRESENT_SCALE):
         torch.testing.assert_close(encoded.get(key), full.get(key))
     assert keys.LATENT not in encoded.keys() and keys.PREDICTION not in encoded.keys()
+
+
+def test_flow_bounds_on_a_tiny_intersection(tiny_intersection, tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("flow_bounds", ROOT / "benchmarks" / "flow_bounds.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    main = module.main
+
+    out = tmp_path / "bounds.md"
+    assert main(["--data", str(tiny_intersection), "--fit-data", str(tiny_intersection), "--preset", "debug",
+                 "--sequences", "4", "--out", str(out)]) == 0
+    text = out.read_text()
+    odometry = next(line for line in text.splitlines() if line.startswith("| odometry"))
+    repeat = next(line for line in text.splitlines() if line.startswith("| Repeat frame"))
+    cells = [float(c) for c in odometry.strip("|").split("|")[1:]]
+    assert len(cells) == PFPConfig.preset("debug").data.future_frames + 1 and all(c >= 0 for c in cells)
+    assert cells[0] < 2 * float(repeat.strip("|").split("|")[1])  # the present motion is known at the present

@@ -172,6 +172,15 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                 f"{batch} and T >= past_frames = {t}; got {tuple(pixels.shape)}. Stack the last {t} frames "
                 f"in dim -4 (e.g. torch.stack(frames, -4)) at the model's image size {h}x{w}."
             )
+        if self.io.odometry:
+            for key in (keys.SPEED, keys.STEERING):
+                value = context.get(key, None)
+                if value is None or tuple(value.shape) != (*batch, pixels.shape[-4], 1):
+                    raise ValueError(
+                        f"This world model's flow starts from the ego's odometry (decoder.odometry=True): the context "
+                        f"needs {key!r} [*batch, T, 1] = {(*batch, pixels.shape[-4], 1)} beside 'pixels', one value per "
+                        f"frame (m/s, rad; the real env's observation has them); got "
+                        f"{None if value is None else tuple(value.shape)}.")
         return pixels
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -186,7 +195,8 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                 "batch_size=[*])) or a default one via PFPWorldModelEnv(model, context=...) / set_context()."
             )
         context = _as_context(context)
-        pixels = self._check_context(context)[..., -self.io.data.past_frames:, :, :, :]
+        past = self.io.data.past_frames
+        pixels = self._check_context(context)[..., -past:, :, :, :]
         lead = pixels.shape[:-4]
         td = TensorDict({keys.PIXELS: pixels.to(self.device)}, batch_size=lead, device=self.device)
         if keys.LATENT in context.keys():
@@ -200,7 +210,9 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         zeros = self.observation_spec.zero(lead)
         out.update(zeros.exclude(keys.HIDDEN, keys.LATENT))
         if self._anchoring[0] is not None:
-            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS))
+            odometry = ([context.get(key)[..., -past:, :].to(self.device) for key in (keys.SPEED, keys.STEERING)]
+                        if self.io.odometry else [])
+            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry)
             for name, value in anchor.items():
                 out.set((keys.ANCHOR, name), value)
         out.update(self.full_done_spec.zero(lead))

@@ -140,12 +140,13 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
     td = env.reset()
     if hasattr(actor, "reset"):
         actor.reset()
-    speeds, on_road, times, pixels, actions, collided = [], [], [], [], [], []
+    speeds, on_road, times, pixels, odometry, actions, collided = [], [], [], [], [], [], []
     total_reward, collision, done, arrived = 0.0, False, False, False
     steps = 0
     while steps < steps_cap and not done:
         if record:
             pixels.append(td[keys.PIXELS].clone())
+            odometry.append(torch.cat([td[keys.SPEED], td[keys.STEERING]]).float())
         start = time.perf_counter()
         td = actor(td)
         times.append(time.perf_counter() - start)
@@ -173,25 +174,32 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
         completion=float(completion), decision_ms=1000 * float(np.mean(times)) if times else 0.0,
         reward=total_reward,
     )
-    frames = (torch.stack(pixels), torch.stack(actions), speeds, on_road, collided) if record and pixels else None
+    frames = ((torch.stack(pixels), torch.stack(odometry), torch.stack(actions), speeds, on_road, collided)
+              if record and pixels else None)
     return result, frames
 
 
 @torch.no_grad()
 def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, *, steps: int | None = None,
-                  reward: SceneReward | None = None, chunk: int = 32) -> torch.Tensor:
+                  reward: SceneReward | None = None, chunk: int = 32,
+                  odometry: torch.Tensor | None = None) -> torch.Tensor:
     """Imagined segmentation from every step of an episode, with the actions then taken.
 
     Step s's context is frames s-T+1..s (the first frame repeated before the start); its future
     uses actions s, s+1, ... (the last one repeated past the end). The latent is the present mean.
+    A model with ``decoder.odometry`` also reads each frame's ``odometry``: (speed m/s, steering rad).
 
     Shapes:
-        pixels [S, 3, H, W] uint8, actions [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
+        pixels [S, 3, H, W] uint8, actions [S, 2], odometry [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
     """
     model = model.eval()
     data = model.io.data
     steps = steps or data.future_frames
     n = pixels.shape[0]
+    if model.io.odometry and (odometry is None or tuple(odometry.shape) != (pixels.shape[0], 2)):
+        raise ValueError(f"imagine_along with an odometry model (decoder.odometry=True) needs odometry [S, 2] = "
+                         f"{(pixels.shape[0], 2)} (speed, steering per frame); got "
+                         f"{None if odometry is None else tuple(odometry.shape)}.")
     world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation",))
     frame_idx = (torch.arange(n)[:, None] + torch.arange(-data.past_frames + 1, 1)[None]).clamp_min(0)
     action_idx = (torch.arange(n)[:, None] + torch.arange(steps)[None]).clamp_max(n - 1)
@@ -199,6 +207,9 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
     for lo in range(0, n, chunk):
         sl = slice(lo, min(lo + chunk, n))
         context = TensorDict({keys.PIXELS: pixels[frame_idx[sl]]}, batch_size=[sl.stop - sl.start])
+        if model.io.odometry:
+            window = odometry[frame_idx[sl]]  # [chunk, T, 2]
+            context.update({keys.SPEED: window[..., :1], keys.STEERING: window[..., 1:]})
         with set_interaction_type(InteractionType.DETERMINISTIC):
             state = world.reset(context)
         planned = actions[action_idx[sl]].to(torch.float32)
@@ -220,16 +231,16 @@ class _Replay:
         return tensordict
 
 
-def _video_views(pixels: torch.Tensor, actions: torch.Tensor, *, model: PFPModel | None,
+def _video_views(pixels: torch.Tensor, odometry: torch.Tensor, actions: torch.Tensor, *, model: PFPModel | None,
                  reward: SceneReward | None, frame_rate: int) -> list[tuple[str, np.ndarray]]:
     """The titled views of a video: the ego's and, with a model, the imagined segmentation 1, N_f / 2, N_f steps ahead.
 
     Shapes:
-        pixels [S, 3, H, W] uint8, actions [S, 2] -> [(title, [S, H, W, 3] uint8)]
+        pixels [S, 3, H, W] uint8, odometry [S, 2] (speed, steering), actions [S, 2] -> [(title, [S, H, W, 3] uint8)]
     """
     views = [("ego view", pixels.permute(0, 2, 3, 1).numpy())]
     if model is not None:
-        seg = imagine_along(model, pixels, actions, reward=reward)
+        seg = imagine_along(model, pixels, actions, reward=reward, odometry=odometry)
         n_f, num_classes = seg.shape[1], model.io.data.num_classes
         for i in sorted({max(n_f // 2 - 1, 0), 0, n_f - 1}):
             views.append((f"imagined +{(i + 1) / frame_rate:.1f} s", colour_classes(seg[:, i], num_classes)))
@@ -240,14 +251,15 @@ def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneRew
     """A labelled GIF of one episode: titled panels, a status line per frame, the class legend below.
 
     Args:
-        frames: ``_episode``'s recording, ``(pixels [S, 3, H, W] uint8, actions [S, 2], speeds [S] m/s,
+        frames: ``_episode``'s recording, ``(pixels [S, 3, H, W] uint8, odometry [S, 2] (the observed speed
+            and steering), actions [S, 2], speeds [S] m/s,
             on_road [S] bool, collided [S] bool: a collision at or before the step)``; step s is the
             one taken from frame s, so its status is what that frame's decision led to.
     """
     if frames is None:
         return
-    pixels, actions, speeds, on_road, collided = frames
-    views = _video_views(pixels, actions, model=model, reward=reward, frame_rate=frame_rate)
+    pixels, odometry, actions, speeds, on_road, collided = frames
+    views = _video_views(pixels, odometry, actions, model=model, reward=reward, frame_rate=frame_rate)
     num_classes = model.io.data.num_classes if model is not None else len(PALETTE)
     n = len(pixels)
     status = [f"step {s + 1}/{n} · {s / frame_rate:.1f} s · speed {speeds[s]:.1f} m/s · "

@@ -34,6 +34,7 @@ from pfp_rl.models.dynamics import Dynamics
 from pfp_rl.models.flow_estimator import FlowEstimator
 from pfp_rl.models.future import FuturePredictor
 from pfp_rl.models.layers import Freezable
+from pfp_rl.models.odometry_flow import OdometryFlow
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
 from pfp_rl.models.rigid_flow import RigidFlowHead
@@ -60,6 +61,7 @@ class ModelIO:
         action_conditioned: whether the future predictor reads the action.
         action_dim: the action's size (read only when action-conditioned).
         hidden_shape: ``(layers, C_d, h, w)`` of the future predictor's state for one rollout.
+        odometry: whether the decoders read the present ``speed`` and ``steering`` (``decoder.odometry``).
     """
 
     name: str
@@ -70,6 +72,7 @@ class ModelIO:
     action_conditioned: bool
     action_dim: int
     hidden_shape: tuple[int, int, int, int]
+    odometry: bool = False
 
     @classmethod
     def of(cls, config: PFPConfig) -> ModelIO:
@@ -77,7 +80,8 @@ class ModelIO:
         return cls(name=config.name, data=config.data, temporal_model=config.dynamics.model,
                    probabilistic=config.distribution.probabilistic, latent_dim=config.distribution.latent_dim,
                    action_conditioned=config.future.action_conditioning, action_dim=config.future.action_dim,
-                   hidden_shape=(config.future.layers, config.dynamics.out_channels, fh, fw))
+                   hidden_shape=(config.future.layers, config.dynamics.out_channels, fh, fw),
+                   odometry=config.decoder.odometry)
 
 
 class PFPModel(TensorDictSequential):
@@ -238,13 +242,15 @@ class PFPModel(TensorDictSequential):
 def check_model_input(tensordict: TensorDictBase, config: PFPConfig, *, needs_future: bool) -> None:
     """Raise a ValueError that says what to pass when ``tensordict`` cannot feed the model."""
     data = config.data
-    required = [keys.PIXELS, keys.COMMAND] + ([keys.ACTION] if config.future.action_conditioning else [])
+    required = [keys.PIXELS, keys.COMMAND] + ([keys.ACTION] if config.future.action_conditioning else []) \
+        + ([keys.SPEED, keys.STEERING] if config.decoder.odometry else [])
     present = set(tensordict.keys(include_nested=True))
     missing = [k for k in required if k not in present]
     if missing:
         raise ValueError(
             f"The model input is missing {missing}; it holds {sorted(map(str, present))}. Pass 'pixels' "
-            f"[*, S, 3, H, W], 'command' [*, S] (and 'action' [*, S, 2] when action-conditioned)."
+            f"[*, S, 3, H, W], 'command' [*, S] (and 'action' [*, S, 2] when action-conditioned, 'speed' and "
+            f"'steering' [*, S, 1] when decoder.odometry=True)."
         )
     pixels = tensordict.get(keys.PIXELS)
     h, w = data.image_size
@@ -291,8 +297,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
-            present_flow=parts.get("present_flow"))
-        decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS]
+            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"))
+        decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(
             FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
@@ -350,6 +356,8 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
             parts["rigid_flow"] = RigidFlowHead(c_d, output_size=tuple(data.image_size))
         if dec.present_flow:
             parts["present_flow"] = FlowEstimator()
+        if dec.odometry:
+            parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size))
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
                                    trunk=ctl.trunk, branch=ctl.branch, pool_size=ctl.pool_size,

@@ -10,8 +10,9 @@ the present frame instead:
   or the finer output of an earlier stage, ``present_stage``);
 - with ``warp=True`` they are pushed along the flow predicted for each future frame
   (:func:`backward_warp`), so the scene scrolls and cars move. That flow is the flow decoder's output,
-  plus optionally the ego's rigid motion (``rigid_flow``) and the flow observed between the last two
-  frames by a pre-trained flow estimator (``present_flow``: training then starts at constant motion);
+  plus optionally the ego's rigid motion (``rigid_flow``), the flow observed between the last two
+  frames by a pre-trained flow estimator (``present_flow``: training then starts at constant motion)
+  and the ego's present motion from its speed and steering (``odometry``, :mod:`pfp_rl.models.odometry_flow`);
 - the paper's decoders on g add a correction: to the logits, and to the log-depth.
 
 :meth:`PresentAnchoredDecoders.anchor` computes what the frames are anchored on once, and
@@ -39,6 +40,7 @@ from torch import nn
 
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.layers import flatten_batch, unflatten_batch
+from pfp_rl.models.odometry_flow import OdometryFlow
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.rigid_flow import RigidFlowHead
 
@@ -105,9 +107,12 @@ class PresentAnchoredDecoders(nn.Module):
         present_flow: a flow estimator on frames (t-1, t) (:class:`~pfp_rl.models.flow_estimator.
             FlowEstimator`, pre-trained with the perception): the flow it observes is added to every
             future frame's flow, or None.
+        odometry: the ego's motion over the next frame from its present speed and steering
+            (:class:`~pfp_rl.models.odometry_flow.OdometryFlow`), added to every future frame's flow, or None;
+            the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels.
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
-    ``"present_heads"``, ``"rigid_flow"``).
+    ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
 
     Shapes:
         g [*, N_f, C_d, h, w], pixels [*, S, 3, H, W] -> (segmentation logits [*, N_f, K, H, W],
@@ -119,10 +124,11 @@ class PresentAnchoredDecoders(nn.Module):
 
     def __init__(self, decoders: FutureDecoders, present_heads: SingleFrameHeads, encoder: PerceptionEncoder, *,
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
-                 rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None) -> None:
+                 rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
+                 odometry: OdometryFlow | None = None) -> None:
         super().__init__()
         self.decoders, self.present_heads, self.rigid_flow = decoders, present_heads, rigid_flow
-        self.present_flow = present_flow
+        self.present_flow, self.odometry = present_flow, odometry
         # The encoder is the model's first stage already: held by reference, not registered a second time,
         # so the state dict (and every checkpoint) lists its weights once.
         self._encoder = (encoder,)
@@ -152,12 +158,14 @@ class PresentAnchoredDecoders(nn.Module):
         current, _ = flatten_batch(pixels[..., t, :, :, :], 3)
         return unflatten_batch(self.present_flow(previous, current), lead)
 
-    def anchor(self, pixels: torch.Tensor) -> dict[str, torch.Tensor]:
+    def anchor(self, pixels: torch.Tensor, speed: torch.Tensor | None = None,
+               steering: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """What every future frame is anchored on, computed once from the context.
 
         Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
         ([*, 1, H, W]: 1 - p(pinned class), or ones) and ``observed_flow`` ([*, 2, H, W]: the flow the
-        estimator saw from t-1 to t, or zeros), from pixels [*, S, 3, H, W].
+        estimator saw from t-1 to t plus the odometry's flow of the present frame, or zeros), from pixels
+        [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame t is read).
         """
         logits, log_depth = self.present(pixels)
         keep = torch.ones_like(log_depth)
@@ -165,6 +173,12 @@ class PresentAnchoredDecoders(nn.Module):
             keep = 1.0 - logits.softmax(-3)[..., self.pinned_class : self.pinned_class + 1, :, :]
         observed = (self.observed_flow(pixels) if self.present_flow is not None
                     else torch.zeros(*log_depth.shape[:-3], 2, *log_depth.shape[-2:], device=log_depth.device))
+        if self.odometry is not None:
+            if speed is None or steering is None:
+                raise ValueError("This model's flow starts from the ego's odometry (decoder.odometry=True): pass "
+                                 "'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
+            t = self.present_index
+            observed = observed + self.odometry(speed[..., t, :].to(observed.dtype), steering[..., t, :].to(observed.dtype))
         return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
 
     def corrections(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -198,8 +212,9 @@ class PresentAnchoredDecoders(nn.Module):
         """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts)."""
         return self.anchored_step(anchor, *self.corrections(g), displacement)
 
-    def forward(self, g: torch.Tensor, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        anchor = self.anchor(pixels)
+    def forward(self, g: torch.Tensor, pixels: torch.Tensor, speed: torch.Tensor | None = None,
+                steering: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        anchor = self.anchor(pixels, speed, steering)
         corrections = self.corrections(g)  # all N_f frames in one decoder call
         displacement = torch.zeros_like(anchor["observed_flow"])
         outputs = []

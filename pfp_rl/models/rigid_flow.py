@@ -13,7 +13,7 @@ from torch import nn
 
 from pfp_rl.models.layers import flatten_batch, unflatten_batch
 
-__all__ = ["RigidFlowHead", "rigid_flow_field"]
+__all__ = ["RigidFlowHead", "fit_rigid_motion", "rigid_flow_field"]
 
 
 def rigid_flow_field(motion: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -42,6 +42,35 @@ def rigid_flow_field(motion: torch.Tensor, size: tuple[int, int]) -> torch.Tenso
     flow_x = cos * x - sin * y + dx - x
     flow_y = sin * x + cos * y + dy - y
     return torch.stack([flow_x, flow_y], dim=-3)
+
+
+def fit_rigid_motion(flow: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """The rigid motion (angle, dx, dy) of :func:`rigid_flow_field` closest to ``flow`` where ``weight`` is set.
+
+    Weighted least squares of the small-angle motion, ``flow ~ (dx - angle * y, dy + angle * x)`` with
+    (x, y) relative to the image centre; exact for pure translations, and for the angles of one frame of
+    driving (a few hundredths of a radian) within ``angle**2 / 2`` of the field's own rotation.
+
+    Shapes:
+        flow [N, 2, H, W], weight [N, H, W] (bool or float) -> [N, 3]
+
+    Examples:
+        >>> field = rigid_flow_field(torch.tensor([[0.0, 1.5, -2.0]]), (8, 8))
+        >>> fit_rigid_motion(field, torch.ones(1, 8, 8)).round(decimals=4).tolist()
+        [[0.0, 1.5, -2.0]]
+    """
+    h, w = flow.shape[-2:]
+    rows = torch.arange(h, device=flow.device, dtype=flow.dtype) - (h - 1) / 2
+    cols = torch.arange(w, device=flow.device, dtype=flow.dtype) - (w - 1) / 2
+    y, x = rows[:, None].expand(h, w), cols[None, :].expand(h, w)
+    weight = weight.to(flow.dtype)
+    total = lambda v: (weight * v).sum((-2, -1))  # noqa: E731 - one sum per image
+    n, sx, sy, sr = total(torch.ones_like(x)), total(x), total(y), total(x * x + y * y)
+    fx, fy = flow[:, 0], flow[:, 1]
+    normal = torch.stack([torch.stack([sr, -sy, sx], -1), torch.stack([-sy, n, torch.zeros_like(n)], -1),
+                          torch.stack([sx, torch.zeros_like(n), n], -1)], -2)  # [N, 3, 3]
+    rhs = torch.stack([total(x * fy - y * fx), total(fx), total(fy)], -1)
+    return torch.linalg.solve(normal, rhs)
 
 
 class RigidFlowHead(nn.Module):

@@ -72,7 +72,7 @@ class PlanningPolicy(HistoryPolicy):
             advantage = TDLambdaEstimator(gamma=gamma, lmbda=lmbda, value_network=value)
             self.planner = MPPIPlanner(self.world, advantage, temperature=temperature, **common)
         self.latent = latent
-        self.in_keys = [keys.PIXELS, keys.IS_INIT]
+        self.in_keys = [keys.PIXELS, keys.IS_INIT] + ([keys.SPEED, keys.STEERING] if model.io.odometry else [])
         self.out_keys = [keys.ACTION]
 
     @torch.no_grad()
@@ -80,10 +80,24 @@ class PlanningPolicy(HistoryPolicy):
         pixels = self._context(tensordict)
         mode = InteractionType.DETERMINISTIC if self.latent == "mean" else InteractionType.RANDOM
         with set_interaction_type(mode):
-            state = self.world.reset(TensorDict({keys.PIXELS: pixels}, batch_size=pixels.shape[:-4]))
+            state = self.world.reset(self._world_context(tensordict, pixels))
         action = self.planner(state)[keys.ACTION]
         tensordict.set(keys.ACTION, action.to(tensordict.get(keys.PIXELS).device))
         return tensordict
+
+    def _world_context(self, tensordict: TensorDictBase, pixels: torch.Tensor) -> TensorDict:
+        """The frame history, and with ``decoder.odometry`` the env's present speed and steering [*, 1]; the
+        world model reads only the present frame's odometry, so it stands for every frame of the history."""
+        lead = pixels.shape[:-4]
+        context = TensorDict({keys.PIXELS: pixels}, batch_size=lead)
+        if self.io.odometry:
+            for key in (keys.SPEED, keys.STEERING):
+                if key not in tensordict.keys():
+                    raise ValueError(f"PlanningPolicy with an odometry model (decoder.odometry=True) reads {key!r} "
+                                     f"[*, 1] from the env's observation; it holds {sorted(map(str, tensordict.keys()))}.")
+                value = tensordict.get(key).to(pixels.device).reshape(*lead, 1, 1)
+                context.set(key, value.expand(*lead, pixels.shape[-4], 1))
+        return context
 
 
 __all__ = ["PlanningPolicy"]

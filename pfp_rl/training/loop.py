@@ -34,6 +34,7 @@ from pfp_rl import keys
 from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.models.pfp_model import PFPModel, build_model
 from pfp_rl.objectives.pfp_loss import PFPLoss
+from pfp_rl.training.calibrate import calibrate_odometry
 from pfp_rl.training.checkpoint import (
     PERCEPTION_CHECKPOINT,
     CheckpointError,
@@ -83,7 +84,7 @@ class TrainResult:
 
 
 def step_seed(seed: int, rank: int, step: int, *, phase: int = 0) -> int:
-    """A well-mixed 63-bit seed for one step of one rank (phase 0: training, 1: pre-training)."""
+    """A well-mixed 63-bit seed for one step of one rank (phase 0: training, 1: pre-training, 2: calibration)."""
     entropy = [seed, rank, phase, step]
     return int(np.random.SeedSequence(entropy).generate_state(2, np.uint64)[0] >> np.uint64(1))
 
@@ -314,6 +315,18 @@ def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, paylo
     return True
 
 
+def _calibrate(model: PFPModel, info: DistInfo, sample, loggers: _Loggers, *, seed: int) -> None:
+    """Fit the odometry's map on rank 0's batches (:func:`~pfp_rl.training.calibrate.calibrate_odometry`), then
+    broadcast it: a fresh run's only step before training with ``decoder.odometry``."""
+    _reseed(step_seed(seed, 0, 0, phase=2))
+    error = calibrate_odometry(model.parts["odometry"], sample, present_index=model.io.data.present_index)
+    if info.distributed:
+        import torch.distributed as dist
+
+        dist.broadcast(model.parts["odometry"].motion.weight.data, src=0)
+    loggers.log("calibrate", {"odometry_epe": error}, 0)
+
+
 def _optimizer(model: PFPModel, payload: dict | None, *, lr: float, ckpt_path: Path
                ) -> tuple[list[torch.nn.Parameter], torch.optim.Optimizer, int]:
     """Adam on the trainable parameters, and the step to start from (a resumed run's state and RNG restored)."""
@@ -365,6 +378,8 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     frozen = _frozen_perception(model, config, info, payload, sample=sample, eval_batches=eval_batches,
                                 loggers=loggers, perception_from=perception_from, progress=progress,
                                 ckpt_path=ckpt_path)
+    if payload is None and config.decoder.odometry:
+        _calibrate(model, info, sample, loggers, seed=tc.seed)
     if compile:
         compile_model(model)
     loss_fn = PFPLoss.from_config(model, config).to(device)

@@ -270,3 +270,21 @@ def test_an_action_of_the_wrong_shape_says_which_shape(model):
 def test_bad_reward_weights_are_refused_naming_the_field(change, match):
     with pytest.raises(ValueError, match=match):
         RewardWeights(**change)
+
+
+def test_an_odometry_world_model_reads_the_present_speed_and_steering():
+    config = CFG.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, -0.04], [0.0, -0.7], [0.3, 0.0]]))
+    env = PFPWorldModelEnv(model)
+    context = _context(2)
+    with pytest.raises(ValueError, match=r"needs 'speed' \[\*batch, T, 1\] = \(2, 3, 1\)"):
+        env.reset(context)
+    context.update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1)})
+    state = env.reset(context)
+    flow = state[keys.ANCHOR_OBSERVED_FLOW]
+    assert flow[:, 1].mean().item() == pytest.approx(0.3 * 8.0, rel=1e-5) and flow[:, 0].abs().max().item() < 1e-6
+    assert _rollout(env, state, 3, torch.zeros(2)).shape == (2, 3)
+    single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1)})
+    check_env_specs(PFPWorldModelEnv(model, context=single))

@@ -104,3 +104,18 @@ def test_leaving_the_road_is_counted_in_completion_and_does_not_end_the_episode(
     assert result.on_road == pytest.approx(sum(on_road) / 15) and not all(on_road) and on_road[0]
     # completion stops at the first step off the road: the steps before it, over the time limit
     assert result.completion == pytest.approx(on_road.index(False) / limit)
+
+
+def test_an_odometry_model_imagines_along_an_episode_and_plans_from_the_env_speed(tmp_path):
+    config = CFG.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "odometry.pt", model=build_model(config), rng=False)
+    h, w = config.data.image_size
+    model = build_model(config).eval()
+    with pytest.raises(ValueError, match=r"needs odometry \[S, 2\]"):
+        imagine_along(model, torch.zeros(5, 3, h, w, dtype=torch.uint8), torch.zeros(5, 2))
+    seg = imagine_along(model, torch.zeros(5, 3, h, w, dtype=torch.uint8), torch.zeros(5, 2), odometry=torch.ones(5, 2))
+    assert seg.shape == (5, config.data.future_frames, h, w)
+    results = drive("plan", checkpoint=path, scenario="highway", episodes=1, max_steps=2, video_dir=tmp_path,
+                    num_candidates=6, top_k=2, optim_steps=1)
+    assert results[0].steps == 2 and (tmp_path / "plan_highway_ep0.gif").stat().st_size > 0

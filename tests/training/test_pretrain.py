@@ -35,3 +35,22 @@ def test_regression_pretraining_reaches_every_class_of_a_tiny_intersection(tiny_
     # frozen with the model: the heads are the model's own and no longer train
     assert all(not p.requires_grad for p in model.parts["present_heads"].parameters())
     assert all(not p.requires_grad for p in model.parts["perception"].semantic.parameters())
+
+
+def test_the_odometry_calibration_on_real_frames_finds_the_frame_rate_over_the_pixel_size(tiny_intersection):
+    # forward motion of v m/s for 1/5 s is v / 5 / (m per px) pixels of scrolling, here 32 px over the view
+    from pfp_rl.data.dataset import load_expert_data
+    from pfp_rl.training.calibrate import calibrate_odometry
+
+    cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    datasets = open_datasets([tiny_intersection], cfg)
+    manifest = load_expert_data(tiny_intersection)[1]
+    torch.manual_seed(0)
+    sample = SequenceSampler(datasets, sequence_length=cfg.data.sequence_length, batch_size=8,
+                             present_index=cfg.data.present_index, balanced=False)
+    model = build_model(cfg)
+    error = calibrate_odometry(model.parts["odometry"], sample, present_index=cfg.data.present_index, batches=4)
+    forward = model.parts["odometry"].motion.weight[2, 0].item()
+    expected = 1 / manifest["frame_rate"] / manifest["metres_per_pixel"]
+    assert forward == pytest.approx(expected, rel=0.1), (forward, expected)
+    assert error < 0.5

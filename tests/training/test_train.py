@@ -243,3 +243,17 @@ def test_perception_from_a_run_without_the_flow_estimator_names_the_missing_part
         _train(cfg.replace(decoder={"present_flow": True}), tmp_path / "second",
                perception_from=Path(first.checkpoint).with_name(PERCEPTION_CHECKPOINT))
 
+
+
+def test_a_fresh_odometry_run_calibrates_once_and_a_resumed_one_keeps_its_fit(tmp_path, tiny_intersection):
+    cfg = _config(steps=2).replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    common = dict(data=[tiny_intersection], out=tmp_path / "run", progress=False, device="cpu", tensorboard=False)
+    train(cfg, **common)
+    fitted = load_model(tmp_path / "run" / "checkpoints" / "latest.pt").parts["odometry"].motion.weight
+    manifest = json.loads((tiny_intersection / "manifest.json").read_text())
+    # forward motion scrolls the view by (1 / frame rate) / (metres per pixel) pixels per m/s
+    assert fitted[2, 0].item() == pytest.approx(1 / manifest["frame_rate"] / manifest["metres_per_pixel"], rel=0.1)
+    log = tmp_path / "run" / "logs" / "scalars" / "calibrate" / "odometry_epe.csv"
+    assert len(log.read_text().splitlines()) == 1
+    train(cfg.replace(train={"steps": 3}), resume=True, **common)
+    assert len(log.read_text().splitlines()) == 1  # not fitted again: the checkpoint's map goes on training

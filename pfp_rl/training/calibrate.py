@@ -1,0 +1,47 @@
+"""Fit the odometry's map to the training data before the first step (``decoder.odometry``, issue 11).
+
+:meth:`~pfp_rl.models.odometry_flow.OdometryFlow.calibrate_` is a closed-form least-squares fit; this
+module feeds it the present frames of a few training batches: their speed, steering and flow labels,
+with the pixels of moving classes (vehicles, the ego, obstacles) left out, since only the static scene
+moves rigidly with the ego.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+
+from pfp_rl import keys
+from pfp_rl.envs.bev import CLASSES
+from pfp_rl.models.odometry_flow import OdometryFlow
+
+__all__ = ["MOVING_CLASSES", "calibrate_odometry"]
+
+MOVING_CLASSES = tuple(CLASSES.index(name) for name in ("vehicle", "ego", "obstacle"))
+"""Classes whose pixels do not move with the static scene."""
+
+
+@torch.no_grad()
+def calibrate_odometry(odometry: OdometryFlow, sample: Callable[[], TensorDictBase], *, present_index: int,
+                       batches: int = 16) -> float:
+    """Fit ``odometry`` (a model's ``parts["odometry"]``) to frame ``present_index`` of ``batches`` batches from
+    ``sample``; returns the fit's mean end-point error on the static pixels (pixels).
+
+    Every frame of a window has its speed, steering and flow label (displacement to the next frame); the
+    present frame's are the ones the model reads.
+    """
+    t = present_index
+    speed, steering, flow, static = [], [], [], []
+    for _ in range(batches):
+        batch = sample()
+        seg = batch.get(keys.SEGMENTATION)[:, t]
+        moving = torch.zeros_like(seg, dtype=torch.bool)
+        for k in MOVING_CLASSES:
+            moving |= seg == k
+        speed.append(batch.get(keys.SPEED)[:, t])
+        steering.append(batch.get(keys.STEERING)[:, t])
+        flow.append(batch.get(keys.FLOW)[:, t].float())
+        static.append(batch.get(keys.FLOW_VALID)[:, t, 0].bool() & ~moving & (seg >= 0))
+    device = odometry.motion.weight.device
+    return float(odometry.calibrate_(*(torch.cat(x).to(device) for x in (speed, steering, flow, static))))
