@@ -105,7 +105,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     rows = []
     with torch.inference_mode():
         for batch in batches:
-            context = random_batch(config, batch, frames=config.data.past_frames).select(keys.PIXELS)
+            context = random_batch(config, batch, frames=config.data.past_frames)
+            context = context.select(keys.PIXELS, keys.SPEED, keys.STEERING)  # odometry models read the last two
             state = env.reset(context.clone())
             planner_state = planner_env.reset(context.clone())
             actions = torch.rand(horizon, batch, action_dim) * 2 - 1

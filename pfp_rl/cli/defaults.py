@@ -12,7 +12,7 @@ FRESH_SEED = 900_000
 
 
 def checkpoint_or_default(checkpoint: str | None, role: str = "model") -> str:
-    """``checkpoint``, else the shipped default (``role`` "model" or "planner"), announced on stdout."""
+    """``checkpoint``, else the shipped default (``role`` "model", "policy" or "planner"), announced on stdout."""
     if checkpoint:
         return checkpoint
     from pfp_rl.study.run import default_checkpoint

@@ -1,6 +1,6 @@
 """``pfp-rl demo``: collect expert data, train the cpu preset briefly, evaluate, draw sampled futures.
 
-Takes about 6 minutes on 2 CPU cores (5.9 min measured) and ends by printing where the data, checkpoint,
+Takes about 7 minutes on 2 CPU cores (6.7 min measured) and ends by printing where the data, checkpoint,
 tables and pictures are. ``--quick`` is a smoke run of about 12 s on the debug preset (11-13 s measured with
 ``--threads 1`` on one core, a training run on the other).
 """
@@ -23,7 +23,9 @@ def add_parser(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="pfp_demo", help="output folder (default ./pfp_demo); reused if it exists")
     p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about 12 s)")
-    p.add_argument("--train-minutes", type=positive_float, default=None, help="training time budget (default 5, quick 1)")
+    p.add_argument("--train-minutes", type=positive_float, default=None,
+                   help="cap on the training time: training stops at the demo's fixed steps or here "
+                        "(default 8, quick 1)")
     p.add_argument("--workers", type=positive_int, default=2, help="collection worker processes (default 2)")
     p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
     add_threads_argument(p, default=1,

@@ -19,8 +19,9 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("drive", help="closed-loop driving with collision rate, speed, completion",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", required=True, choices=POLICIES, help="who drives")
-    p.add_argument("--checkpoint", default=None, help="trained model for imitation and plan (default: the one shipped in pfp_rl/assets; "
-                   "the action-conditioned planner model for plan)")
+    p.add_argument("--checkpoint", default=None,
+                   help="trained model for imitation and plan (default: the shipped imitation policy "
+                        "pfp_rl/assets/cpu_policy.pt; the action-conditioned planner model for plan)")
     p.add_argument("--scenario", default="highway", choices=tuple(SCENARIOS), help="highway-env scenario")
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes (seed, seed + 1, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
@@ -54,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         writable_folder(Path(args.output).parent, "--output's folder")
     planner_kwargs = {}
     if args.policy != "expert":
-        args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "model")
+        args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "policy")
     if args.policy == "plan":
         planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
                               optim_steps=args.optim_steps)

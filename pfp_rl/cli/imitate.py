@@ -4,8 +4,8 @@ Only the control head changes (:mod:`pfp_rl.policies.imitation_training`), so th
 those of CKPT. One DAgger round is a ``collect --dagger`` and an ``imitate`` on everything so far:
 
 Examples:
-    pfp-rl collect --scenario intersection --episodes 20 --seed 60000 --dagger pfp_rl/assets/cpu.pt --out data/dagger1
-    pfp-rl imitate --checkpoint pfp_rl/assets/cpu.pt --data data/intersection data/dagger1 --steps 1000 --out runs/dagger1
+    pfp-rl collect --scenario intersection --episodes 20 --seed 60000 --dagger pfp_rl/assets/cpu_policy.pt --out data/dagger1
+    pfp-rl imitate --checkpoint pfp_rl/assets/cpu_policy.pt --data data/intersection data/dagger1 --steps 1000 --out runs/dagger1
     pfp-rl drive --policy imitation --checkpoint runs/dagger1/checkpoints/latest.pt --scenario intersection --episodes 8
 """
 from __future__ import annotations
@@ -19,7 +19,8 @@ from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_f
 def add_parser(subparsers) -> None:
     p = subparsers.add_parser("imitate", help="fine-tune the control head by conditional imitation (DAgger rounds)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=None, help="the model to start from (default: the shipped one)")
+    p.add_argument("--checkpoint", default=None,
+                   help="the model to start from (default: the shipped imitation policy, pfp_rl/assets/cpu_policy.pt)")
     p.add_argument("--data", nargs="+", required=True, metavar="PATH", help="expert and DAgger dataset folders")
     p.add_argument("--eval-data", nargs="+", default=None, metavar="PATH",
                    help="held-out folders: the control loss before and after")
@@ -44,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     apply_threads(args.threads)
     out = writable_folder(args.out, "--out")
-    checkpoint = checkpoint_or_default(args.checkpoint)
+    checkpoint = checkpoint_or_default(args.checkpoint, "policy")
     model = load_model(checkpoint)
     if args.set:
         not_control = [item for item in args.set if not item.startswith("control.")]

@@ -242,6 +242,9 @@ class DecoderConfig:
     steering (``pfp_rl.models.odometry_flow``, fitted to the training data's flow labels before the first
     step), is every future frame's flow before the decoder's correction. The model then reads ``speed`` and
     ``steering`` [*, S, 1] beside the pixels. Off in the paper, which sees only images."""
+    detach_warp: bool = False
+    """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
+    moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
@@ -250,7 +253,7 @@ class DecoderConfig:
                f"Unknown decoder.present_path {self.present_path!r}; expected one of {PRESENT_PATHS}.")
         require(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
                f"decoder.pinned_class must be a class index or -1 (none), got {self.pinned_class!r}.")
-        for flag in ("rigid_flow", "present_flow", "odometry"):
+        for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
 

@@ -297,7 +297,7 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
-            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"))
+            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"), detach_warp=dec.detach_warp)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(

@@ -110,6 +110,8 @@ class PresentAnchoredDecoders(nn.Module):
         odometry: the ego's motion over the next frame from its present speed and steering
             (:class:`~pfp_rl.models.odometry_flow.OdometryFlow`), added to every future frame's flow, or None;
             the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels.
+        detach_warp: the warp moves the present along the flow without passing the segmentation and depth
+            losses' gradient into it: the flow then learns from the flow labels alone.
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
     ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
@@ -125,7 +127,7 @@ class PresentAnchoredDecoders(nn.Module):
     def __init__(self, decoders: FutureDecoders, present_heads: SingleFrameHeads, encoder: PerceptionEncoder, *,
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
-                 odometry: OdometryFlow | None = None) -> None:
+                 odometry: OdometryFlow | None = None, detach_warp: bool = False) -> None:
         super().__init__()
         self.decoders, self.present_heads, self.rigid_flow = decoders, present_heads, rigid_flow
         self.present_flow, self.odometry = present_flow, odometry
@@ -133,7 +135,7 @@ class PresentAnchoredDecoders(nn.Module):
         # so the state dict (and every checkpoint) lists its weights once.
         self._encoder = (encoder,)
         self.present_index, self.present_stage = present_index, present_stage
-        self.warp, self.pinned_class = warp, pinned_class
+        self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -178,7 +180,8 @@ class PresentAnchoredDecoders(nn.Module):
                 raise ValueError("This model's flow starts from the ego's odometry (decoder.odometry=True): pass "
                                  "'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
             t = self.present_index
-            observed = observed + self.odometry(speed[..., t, :].to(observed.dtype), steering[..., t, :].to(observed.dtype))
+            speed, steering = (x[..., t, :].to(observed.dtype) for x in (speed, steering))
+            observed = observed + self.odometry(speed, steering)
         return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
 
     def corrections(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -201,7 +204,8 @@ class PresentAnchoredDecoders(nn.Module):
         flow = (flow + anchor["observed_flow"]) * anchor["keep"]  # the pinned class neither moves nor flows
         present = anchor["present"]
         if self.warp:
-            displacement = flow + backward_warp(displacement, flow)
+            moving = flow.detach() if self.detach_warp else flow
+            displacement = moving + backward_warp(displacement, moving)
             present = backward_warp(present, displacement)
         k = present.shape[-3] - 1
         depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)

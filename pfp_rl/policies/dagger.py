@@ -22,7 +22,7 @@ mixes them with the expert's datasets as they are (``pfp-rl imitate --data EXPER
 Examples:
     >>> from pfp_rl.data.dataset import collect_expert_data   # doctest: +SKIP
     >>> collect_expert_data("data/dagger1", "intersection", 10, seed=60000,
-    ...                     dagger=DaggerSettings("pfp_rl/assets/cpu.pt"))   # doctest: +SKIP
+    ...                     dagger=DaggerSettings("pfp_rl/assets/cpu_policy.pt"))   # doctest: +SKIP
 """
 from __future__ import annotations
 

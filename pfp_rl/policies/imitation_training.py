@@ -10,7 +10,7 @@ loss reads), balanced by steering and speed as in training (:class:`~pfp_rl.data
 
 Examples:
     >>> from pfp_rl.training.checkpoint import load_model   # doctest: +SKIP
-    >>> model = load_model("pfp_rl/assets/cpu.pt")   # doctest: +SKIP
+    >>> model = load_model("pfp_rl/assets/cpu_policy.pt")   # doctest: +SKIP
     >>> result = fit_control_head(model, ["data/intersection", "data/dagger1"], steps=1000)  # doctest: +SKIP
 """
 from __future__ import annotations

@@ -10,7 +10,7 @@
     OUT/demo_summary.json                           the stage times and where everything is
 
 Datasets and a finished run already in ``OUT`` are reused, so a second call only redoes what is
-missing. The default size takes about 6 minutes on 2 CPU cores; ``quick=True`` is a smoke run of about
+missing. The default size takes about 7 minutes on 2 CPU cores; ``quick=True`` is a smoke run of about
 12 s on the debug preset (README, "The demo").
 """
 from __future__ import annotations
@@ -36,10 +36,12 @@ class DemoSize:
     """Training episodes per scenario."""
     test_episodes: dict[str, int]
     steps: int
+    """Training steps: a fixed number, so that every run of the demo trains the same model (a time budget
+    stopped two runs at 378 and 429 steps, whose M_perception differed by 27 points)."""
     batch_size: int
     pretrain_steps: int
     train_minutes: float
-    """Training stops after this long even if ``steps`` are not done."""
+    """A cap for slow machines: training stops after this long even if ``steps`` are not done."""
     eval_sequences: int
     pictures: int
     duration: float | None = None
@@ -48,8 +50,8 @@ class DemoSize:
 
 DEMO_SIZES = {
     "full": DemoSize(preset="cpu", episodes={"intersection": 20, "roundabout": 20},
-                     test_episodes={"intersection": 4, "roundabout": 4}, steps=600, batch_size=4,
-                     pretrain_steps=800, train_minutes=5.0, eval_sequences=32, pictures=3),
+                     test_episodes={"intersection": 4, "roundabout": 4}, steps=400, batch_size=4,
+                     pretrain_steps=800, train_minutes=8.0, eval_sequences=32, pictures=3),
     "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
                       test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
                       train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0),

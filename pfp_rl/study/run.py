@@ -215,7 +215,8 @@ def run_variant(variant: Variant, settings: StudySettings, *, data_root: Path, r
 
 
 def default_checkpoint(role: str = "model") -> Path:
-    """The checkpoint a full cpu-preset study shipped in ``pfp_rl/assets/`` ("model" or "planner")."""
+    """The checkpoint shipped in ``pfp_rl/assets/`` for ``role`` ("model", "policy" or "planner",
+    :data:`~pfp_rl.study.settings.DEFAULT_CHECKPOINTS`)."""
     if role not in DEFAULT_CHECKPOINTS:
         raise ValueError(f"Unknown default checkpoint {role!r}; expected one of {tuple(DEFAULT_CHECKPOINTS)}.")
     path = study_settings.ASSETS / DEFAULT_CHECKPOINTS[role]  # looked up at call time (tests move ASSETS)

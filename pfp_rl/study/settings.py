@@ -22,9 +22,11 @@ AMBIGUOUS_SCENARIOS: tuple[str, ...] = ("intersection", "roundabout")
 """Scenarios whose futures branch (routes at junctions): the positives of the entropy AUROC."""
 TEST_SEED_OFFSET = 100_000
 DRIVE_SEED_OFFSET = 200_000
-DEFAULT_CHECKPOINTS: dict[str, str] = {"model": "cpu.pt", "planner": "cpu_planner.pt"}
-"""Files under ``pfp_rl/assets/`` that a full cpu-preset study writes: the best probabilistic model
-(by M_perception) and the action-conditioned model the planner needs."""
+DEFAULT_CHECKPOINTS: dict[str, str] = {"model": "cpu.pt", "policy": "cpu_policy.pt", "planner": "cpu_planner.pt"}
+"""Files under ``pfp_rl/assets/``: the world model (``eval``, ``visualize``, imagined rollouts), the imitation
+policy (``drive --policy imitation``, ``imitate``: a model whose control head DAgger trained, docs/DRIVING.md)
+and the action-conditioned model the planner needs. A full cpu-preset study writes the first (its best
+probabilistic model by M_perception) and the last."""
 ASSETS = Path(__file__).resolve().parents[1] / "assets"  # pfp_rl/assets
 
 @dataclass(frozen=True)

@@ -99,7 +99,7 @@ def test_leaving_the_road_is_counted_in_completion_and_does_not_end_the_episode(
     steer_right = lambda td: td.set(keys.ACTION, torch.tensor([0.0, 0.3]))  # noqa: E731 - off the lanes
     result, frames = _episode(env, steer_right, policy="steer", episode=0, steps_cap=15, limit=limit, record=True)
     env.close()
-    on_road = frames[3]  # highway-env's vehicle.on_road after each step
+    on_road = frames[4]  # highway-env's vehicle.on_road after each step (after pixels, odometry, actions, speeds)
     assert result.steps == 15 and not result.collision  # highway-env does not end it, and neither does drive
     assert result.on_road == pytest.approx(sum(on_road) / 15) and not all(on_road) and on_road[0]
     # completion stops at the first step off the road: the steps before it, over the time limit

@@ -102,3 +102,23 @@ def test_an_odometry_model_says_what_it_needs_without_speed():
 def test_odometry_needs_the_warp_path():
     with pytest.raises(ValueError, match="decoder.odometry=True needs decoder.present_path='warp'"):
         PFPConfig.preset("debug").replace(decoder={"odometry": True})
+
+
+def test_with_detach_warp_only_the_flow_loss_trains_the_flow_the_present_moves_along():
+    def flow_gradient(detach_warp: bool) -> tuple[float, float]:
+        config = PFPConfig.preset("debug").replace(
+            decoder={"present_path": "warp", "pinned_class": 4, "rigid_flow": True, "detach_warp": detach_warp})
+        torch.manual_seed(0)
+        model = build_model(config)
+        model.parts["rigid_flow"].motion.bias.data.fill_(0.5)  # a moving scene, so the warp depends on the flow
+        out = model(random_batch(config, 2))
+        bias = model.parts["rigid_flow"].motion.bias
+        seg = torch.autograd.grad(out["prediction", "segmentation"].square().sum(), bias, retain_graph=True,
+                                  allow_unused=True)[0]
+        flow = torch.autograd.grad(out["prediction", "flow"].square().sum(), bias)[0]
+        return 0.0 if seg is None else seg.abs().sum().item(), flow.abs().sum().item()
+
+    seg_joint, flow_joint = flow_gradient(False)
+    seg_detached, flow_detached = flow_gradient(True)
+    assert seg_joint > 0 and seg_detached == 0.0
+    assert flow_detached == pytest.approx(flow_joint) and flow_detached > 0

@@ -128,9 +128,9 @@ def test_flipped_bytes_in_the_weights_are_caught_by_the_checksum(tmp_path, debug
 
 
 def test_shipped_checkpoints_carry_a_checksum():
-    from pfp_rl.study.run import default_checkpoint
+    from pfp_rl.study.run import DEFAULT_CHECKPOINTS, default_checkpoint
 
-    for role in ("model", "planner"):
+    for role in DEFAULT_CHECKPOINTS:
         payload = load_checkpoint(default_checkpoint(role))
         assert payload["checksum"] == tensors_checksum(payload["model"])
 
