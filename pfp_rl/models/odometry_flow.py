@@ -3,9 +3,9 @@
 In an ego-centred, heading-aligned bird's-eye view the static scene moves by the inverse of the ego's
 motion. A car knows that motion from its speedometer and steering angle, as FIERY and MILE give their
 models the ego's motion; the paper's model sees only images. Measured on 64 tuning windows
-(docs/LEARNING.md): the rigid flow predicted from the present speed and steering alone has an
-end-point error of 0.34 px at +0.2 s against *Repeat frame*'s 0.37 px (whose flow label is computed from
-the next frame), where the models that read only images reach 0.9-1.0 px.
+(``benchmarks/flow_bounds.py``, docs/LEARNING.md): the rigid flow of the present speed and steering alone
+has an end-point error of 0.37 px at +0.2 s, level with *Repeat frame*'s 0.37 px (whose flow label is
+computed from the next frame), where the previous model, which reads only images, was at 1.01 px.
 
 Under the kinematic bicycle model highway-env drives, the motion over one frame is linear in
 ``speed`` and ``speed * tan(steering)`` (translation along the heading; heading change and lateral
