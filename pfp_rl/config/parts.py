@@ -242,9 +242,15 @@ class DecoderConfig:
     steering (``pfp_rl.models.odometry_flow``, fitted to the training data's flow labels before the first
     step), is every future frame's flow before the decoder's correction. The model then reads ``speed`` and
     ``steering`` [*, S, 1] beside the pixels. Off in the paper, which sees only images."""
+    freeze_odometry: bool = False
+    """With ``odometry``: the map stays as calibrated before the first step (no gradient); off, it trains
+    with the rest of the model."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
+    pin_segmentation: bool = False
+    """With ``pinned_class``: its logit is the present frame's at every horizon, not warped and not corrected,
+    so the warp leaves no trail of the ego on the pixels that sample from inside its footprint."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
@@ -253,6 +259,11 @@ class DecoderConfig:
                f"Unknown decoder.present_path {self.present_path!r}; expected one of {PRESENT_PATHS}.")
         require(isinstance(self.pinned_class, int) and self.pinned_class >= -1,
                f"decoder.pinned_class must be a class index or -1 (none), got {self.pinned_class!r}.")
+        require(not self.pin_segmentation or self.pinned_class >= 0,
+               "decoder.pin_segmentation=True keeps the pinned class's logit in place: set decoder.pinned_class too "
+               f"(the ego is class 4), got {self.pinned_class}.")
+        require(not self.freeze_odometry or self.odometry,
+               "decoder.freeze_odometry=True keeps the odometry map as calibrated: set decoder.odometry=true too.")
         for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")

@@ -43,6 +43,8 @@ class OdometryFlow(nn.Module):
 
     Args:
         output_size: (H, W) of the flow field.
+        trainable: whether training moves the map after :meth:`calibrate_` has fitted it (else it stays
+            as calibrated: ``decoder.freeze_odometry``).
 
     The map starts at zero (no motion) until :meth:`calibrate_` fits it.
 
@@ -55,11 +57,12 @@ class OdometryFlow(nn.Module):
         0.0
     """
 
-    def __init__(self, *, output_size: tuple[int, int]) -> None:
+    def __init__(self, *, output_size: tuple[int, int], trainable: bool = True) -> None:
         super().__init__()
         self.output_size = tuple(output_size)
         self.motion = nn.Linear(2, 3, bias=False)  # at rest the view does not move
         nn.init.zeros_(self.motion.weight)
+        self.motion.weight.requires_grad_(trainable)
 
     def forward(self, speed: torch.Tensor, steering: torch.Tensor) -> torch.Tensor:
         flat, lead = flatten_batch(odometry_features(speed, steering), 1)

@@ -297,7 +297,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
-            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"), detach_warp=dec.detach_warp)
+            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"), detach_warp=dec.detach_warp,
+            pin_segmentation=dec.pin_segmentation)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(
@@ -357,7 +358,7 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
         if dec.present_flow:
             parts["present_flow"] = FlowEstimator()
         if dec.odometry:
-            parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size))
+            parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size), trainable=not dec.freeze_odometry)
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
                                    trunk=ctl.trunk, branch=ctl.branch, pool_size=ctl.pool_size,

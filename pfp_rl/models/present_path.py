@@ -24,6 +24,10 @@ is exactly the present frame's own prediction: training starts at Repeat frame (
 labels) instead of from blobs. The ego sits at a fixed pixel of an ego-centred view, so its flow is 0;
 ``pinned_class`` (the ego) scales the predicted flow by ``1 - p(class)`` of the present frame, which the
 model knows from its own segmentation, so a smeared flow does not carry the ego away over 10 steps.
+The warp still carries the ego's logits onto the pixels that sample from inside its footprint, a trail
+behind the car in every frame; ``pin_segmentation`` keeps the pinned class's logit channel as the present
+frame's instead, unwarped and uncorrected, at every horizon (measured on the shipped model without
+retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md).
 
 The flow used to reach frame t+i is the flow predicted *for* frame t+i (its displacement to t+i+1):
 the present frame's own flow is not among the predictions, and under smooth motion consecutive flows
@@ -112,6 +116,8 @@ class PresentAnchoredDecoders(nn.Module):
             the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels.
         detach_warp: the warp moves the present along the flow without passing the segmentation and depth
             losses' gradient into it: the flow then learns from the flow labels alone.
+        pin_segmentation: the pinned class's logit is the present frame's at every horizon (not warped, not
+            corrected), so the warp leaves no trail of it; needs ``pinned_class``.
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
     ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
@@ -127,8 +133,11 @@ class PresentAnchoredDecoders(nn.Module):
     def __init__(self, decoders: FutureDecoders, present_heads: SingleFrameHeads, encoder: PerceptionEncoder, *,
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
-                 odometry: OdometryFlow | None = None, detach_warp: bool = False) -> None:
+                 odometry: OdometryFlow | None = None, detach_warp: bool = False,
+                 pin_segmentation: bool = False) -> None:
         super().__init__()
+        if pin_segmentation and pinned_class is None:
+            raise ValueError("pin_segmentation=True keeps the pinned class's logit in place: pass pinned_class too.")
         self.decoders, self.present_heads, self.rigid_flow = decoders, present_heads, rigid_flow
         self.present_flow, self.odometry = present_flow, odometry
         # The encoder is the model's first stage already: held by reference, not registered a second time,
@@ -136,6 +145,7 @@ class PresentAnchoredDecoders(nn.Module):
         self._encoder = (encoder,)
         self.present_index, self.present_stage = present_index, present_stage
         self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
+        self.pin_segmentation = pin_segmentation
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -209,7 +219,12 @@ class PresentAnchoredDecoders(nn.Module):
             present = backward_warp(present, displacement)
         k = present.shape[-3] - 1
         depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
-        return present[..., :k, :, :] + seg_correction, depth, flow, displacement
+        logits = present[..., :k, :, :] + seg_correction
+        if self.pin_segmentation:
+            e = self.pinned_class
+            logits = torch.cat([logits[..., :e, :, :], anchor["present"][..., e : e + 1, :, :], logits[..., e + 1 :, :, :]],
+                               dim=-3)
+        return logits, depth, flow, displacement
 
     def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor
              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -91,5 +91,6 @@ def test_cpu_preset_is_the_learning_recipe_and_paper_stays_faithful():
     assert cpu.control.detach_dynamics and cpu.control.speed_scale != 1.0 and cpu.train.pretrain_steps >= 1500
     assert paper.decoder.present_path == "none" and not paper.control.detach_dynamics
     assert cpu.decoder.odometry and not paper.decoder.odometry  # the paper's model sees only images
+    assert cpu.decoder.pin_segmentation and cpu.decoder.freeze_odometry  # docs/LEARNING.md, the ego's trail
     assert (paper.control.speed_offset, paper.control.speed_scale, paper.control.steering_scale) == (0.0, 1.0, 1.0)
     assert paper.loss.gamma_future == 0.6

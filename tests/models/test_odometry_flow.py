@@ -122,3 +122,19 @@ def test_with_detach_warp_only_the_flow_loss_trains_the_flow_the_present_moves_a
     seg_detached, flow_detached = flow_gradient(True)
     assert seg_joint > 0 and seg_detached == 0.0
     assert flow_detached == pytest.approx(flow_joint) and flow_detached > 0
+
+
+def test_a_frozen_odometry_map_stays_as_calibrated_while_the_rest_trains():
+    config = PFPConfig.preset("debug").replace(
+        decoder={"present_path": "warp", "pinned_class": 4, "odometry": True, "freeze_odometry": True})
+    torch.manual_seed(0)
+    model = build_model(config)
+    head = model.parts["odometry"]
+    head.motion.weight.data.copy_(TRUE_MAP)  # what calibrate_ writes
+    assert not head.motion.weight.requires_grad
+    out = model(random_batch(config, 2))
+    out["prediction", "flow"].square().sum().backward()
+    assert head.motion.weight.grad is None and torch.equal(head.motion.weight, TRUE_MAP)
+    assert model.parts["decoders"].flow.head.bias.grad.abs().sum() > 0  # the corrections still learn
+    with pytest.raises(ValueError, match="set decoder.odometry=true too"):
+        PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "freeze_odometry": True})

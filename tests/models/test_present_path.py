@@ -97,7 +97,7 @@ class _FixedHeads(nn.Module):
         return logits, torch.ones(*lead, 1, *self.logits.shape[-2:])
 
 
-def _anchored(pinned_class, flow_xy=(1.0, 0.0)):
+def _anchored(pinned_class, flow_xy=(1.0, 0.0), pin_segmentation=False):
     from pfp_rl.models.perception import PerceptionEncoder
 
     """A warp path on 8x8 images: class 1 everywhere, class 2 (the 'ego') at pixel (4, 4), uniform flow."""
@@ -109,7 +109,7 @@ def _anchored(pinned_class, flow_xy=(1.0, 0.0)):
     logits[1, 4, 4], logits[2, 4, 4] = -10.0, 10.0
     encoder = PerceptionEncoder(stage_channels=(4,), out_channels=4, motion=False)
     return PresentAnchoredDecoders(decoders.eval(), _FixedHeads(logits), encoder, present_index=0,
-                                   warp=True, pinned_class=pinned_class)
+                                   warp=True, pinned_class=pinned_class, pin_segmentation=pin_segmentation)
 
 
 def test_pinned_class_stays_where_it_is_while_the_scene_moves():
@@ -118,6 +118,25 @@ def test_pinned_class_stays_where_it_is_while_the_scene_moves():
     assert (labels[0, :, 4, 4] == 2).all()
     free = _anchored(pinned_class=None)(g, pixels)[0].argmax(-3)
     assert free[0, 0, 4, 5] == 2 and free[0, 2, 4, 7] == 2  # unpinned, the ego drifts one pixel a step
+
+
+def test_pinned_class_leaves_no_trail_only_with_pin_segmentation():
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    # The pixel right of the ego samples from inside its footprint: without pin_segmentation it turns into the ego.
+    trailing = _anchored(pinned_class=2)(g, pixels)[0].argmax(-3)
+    assert trailing[0, 0, 4, 5] == 2
+    pinned = _anchored(pinned_class=2, pin_segmentation=True)(g, pixels)[0]  # [1, 3, K, 8, 8]
+    labels = pinned.argmax(-3)
+    assert (labels[0, :, 4, 4] == 2).all() and (labels == 2).sum() == 3  # the ego's pixel, once per frame
+    assert (pinned[0, :, 2] == _anchored(None).present_heads.logits[2]).all()  # its logit is the present's
+    assert (labels[0, :, 4, 5] != 2).all()  # what was under the ego is unknown, but it is not the ego
+
+
+def test_pin_segmentation_needs_a_pinned_class():
+    with pytest.raises(ValueError, match="decoder.pinned_class too"):
+        _config("warp", pin_segmentation=True)
+    with pytest.raises(ValueError, match="pass pinned_class too"):
+        _anchored(pinned_class=None, pin_segmentation=True)
 
 
 def test_present_path_trains_end_to_end_and_the_perception_stays_frozen():
