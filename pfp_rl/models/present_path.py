@@ -26,8 +26,8 @@ labels) instead of from blobs. The ego sits at a fixed pixel of an ego-centred v
 model knows from its own segmentation, so a smeared flow does not carry the ego away over 10 steps.
 The warp still carries the ego's logits onto the pixels that sample from inside its footprint, a trail
 behind the car in every frame; ``pin_segmentation`` keeps the pinned class's logit channel as the present
-frame's instead, unwarped and uncorrected, at every horizon (measured on the shipped model without
-retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md).
+frame's instead, unwarped and uncorrected, at every horizon (switched on in the previous shipped model
+without retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md).
 
 The flow used to reach frame t+i is the flow predicted *for* frame t+i (its displacement to t+i+1):
 the present frame's own flow is not among the predictions, and under smooth motion consecutive flows

@@ -125,10 +125,11 @@ def test_pinned_class_leaves_no_trail_only_with_pin_segmentation():
     # The pixel right of the ego samples from inside its footprint: without pin_segmentation it turns into the ego.
     trailing = _anchored(pinned_class=2)(g, pixels)[0].argmax(-3)
     assert trailing[0, 0, 4, 5] == 2
-    pinned = _anchored(pinned_class=2, pin_segmentation=True)(g, pixels)[0]  # [1, 3, K, 8, 8]
+    path = _anchored(pinned_class=2, pin_segmentation=True)
+    pinned = path(g, pixels)[0]  # [1, 3, K, 8, 8]
     labels = pinned.argmax(-3)
     assert (labels[0, :, 4, 4] == 2).all() and (labels == 2).sum() == 3  # the ego's pixel, once per frame
-    assert (pinned[0, :, 2] == _anchored(None).present_heads.logits[2]).all()  # its logit is the present's
+    assert (pinned[0, :, 2] == path.present_heads.logits[2]).all()  # its logit is the present's
     assert (labels[0, :, 4, 5] != 2).all()  # what was under the ego is unknown, but it is not the ego
 
 
