@@ -115,12 +115,13 @@ def main() -> int:
     for folder in args.data:
         manifest = json.loads((Path(folder) / MANIFEST).read_text())
         scenario = manifest.get("scenario", Path(folder).name)
-        batches = fixed_batches([folder], model.config, sequences=args.sequences, batch_size=16)
+        # unseen scales too: what a camera the model never saw costs is part of the report
+        batches = fixed_batches([folder], model.config, sequences=args.sequences, batch_size=16, check_scale=False)
         windows[scenario] = batches
         report = evaluate(model, batches, num_samples=4)
         diversity = {k: sum(sample_diversity(model, b)[k] * b.shape[0] for b in batches) / report["sequences"]
                      for k in ("sample_diversity", "present_entropy")}
-        lines += scenario_section(f"{scenario} (`{folder}`)", report, per_class_iou(model, batches, horizons),
+        lines += scenario_section(f"{scenario} at {manifest['metres_per_pixel']} m/px (`{folder}`)", report, per_class_iou(model, batches, horizons),
                                   diversity, horizons)
         summary[scenario] = {"report": report, "diversity": diversity}
     records = entropy_records(model, windows)

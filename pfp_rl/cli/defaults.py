@@ -36,5 +36,5 @@ def data_or_fresh(data: list[str] | None, checkpoint: str, out: Path, *, scenari
     if not (path / MANIFEST).exists() or read_manifest(path)["episodes"] < episodes:
         print(f"no --data given: collecting {episodes} held-out {scenario} episodes into {path}")
         collect_until(path, scenario, episodes, seed=FRESH_SEED, image_size=tuple(config.data.image_size),
-                      frame_rate=config.data.frame_rate)
+                      frame_rate=config.data.frame_rate, metres_per_pixel=config.data.metres_per_pixel)
     return [str(path)]

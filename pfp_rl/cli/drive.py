@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_int, writable_folder
+from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_float, positive_int, writable_folder
 from pfp_rl.evaluation.drive import POLICIES
 from pfp_rl.envs.scenarios import SCENARIOS
 
@@ -34,6 +34,8 @@ def add_parser(subparsers) -> None:
     p.add_argument("--optim-steps", type=positive_int, default=2,
                    help="planner iterations per decision (default 2; the defaults fit 200 ms on one CPU core)")
     p.add_argument("--resolution", type=positive_int, default=64, help="view size without a checkpoint (expert)")
+    p.add_argument("--metres-per-pixel", type=positive_float, default=None,
+                   help="view scale (default per scenario, as `pfp-rl collect`)")
     p.add_argument("--video", default=None, metavar="DIR", help="write GIFs of the first episodes here")
     p.add_argument("--video-episodes", type=positive_int, default=1, help="how many episodes to film")
     p.add_argument("--output", default=None, metavar="FILE", help="write the table (Markdown) and FILE.json")
@@ -62,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     results = drive(
         args.policy, checkpoint=args.checkpoint, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
         max_steps=args.max_steps, command=args.high_level_command, planner=args.planner,
-        image_size=(args.resolution, args.resolution), video_dir=args.video, video_episodes=args.video_episodes,
+        image_size=(args.resolution, args.resolution), metres_per_pixel=args.metres_per_pixel, video_dir=args.video,
+        video_episodes=args.video_episodes,
         **planner_kwargs,
     )
     print(format_table(results))

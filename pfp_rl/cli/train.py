@@ -28,7 +28,8 @@ from pfp_rl.config.pfp_config import PFPConfig
 
 
 def parse_value(text: str, annotation, *, where: str):
-    """``text`` of ``--set PART.FIELD=text`` as the field's type (bool, int, float, str or a tuple of ints).
+    """``text`` of ``--set PART.FIELD=text`` as the field's type (bool, int, float, str, a tuple of ints, or
+    one of them or None: ``none``).
 
     Bools take true/false, yes/no, on/off or 1/0 (any case); ints refuse fractions; tuples take a JSON list
     or comma-separated values. Anything else raises a ValueError naming the field, the value and the type.
@@ -36,6 +37,11 @@ def parse_value(text: str, annotation, *, where: str):
     def refuse(expected: str) -> ValueError:
         return ValueError(f"--set {where}={text!r}: expected {expected}.")
 
+    options = typing.get_args(annotation)
+    if type(None) in options and len(options) == 2:  # X | None
+        if text.strip().lower() in ("none", "null"):
+            return None
+        annotation = next(a for a in options if a is not type(None))
     if annotation is bool:
         value = {"true": True, "yes": True, "on": True, "1": True,
                  "false": False, "no": False, "off": False, "0": False}.get(text.strip().lower())
@@ -94,8 +100,8 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_config(args: argparse.Namespace) -> PFPConfig:
     config = parse_overrides(PFPConfig.preset(args.preset), args.overrides)
-    train = {name: getattr(args, name) for name in ("steps", "batch_size", "lr", "pretrain_steps", "seed",
-                                                     "eval_every", "checkpoint_every", "log_every")
+    train = {name: getattr(args, name) for name in ("steps", "batch_size", "lr", "pretrain_steps", "pretrain_lr",
+                                                     "seed", "eval_every", "checkpoint_every", "log_every")
              if getattr(args, name, None) is not None}
     return config.replace(train=train) if train else config
 
@@ -117,6 +123,7 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--batch-size", type=positive_int, help="sequences per step and rank")
     p.add_argument("--lr", type=positive_float, help="Adam learning rate (default: the preset's; paper 3e-4, cpu 1e-3)")
     p.add_argument("--pretrain-steps", type=non_negative_int, help="single-frame perception pre-training steps, then frozen")
+    p.add_argument("--pretrain-lr", type=positive_float, help="Adam learning rate of the pre-training (default: --lr)")
     p.add_argument("--seed", type=int)
     p.add_argument("--eval-every", type=positive_int)
     p.add_argument("--checkpoint-every", type=positive_int)

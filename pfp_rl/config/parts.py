@@ -62,6 +62,11 @@ class DataConfig:
     frame_rate: int = 5
     """Frames per second of the data (paper: 5 Hz): what one step of the past, future and control means.
     Checked against every dataset it trains on or is tested on."""
+    metres_per_pixel: float | None = None
+    """Ground size of one pixel of the camera the model learns from. Training records it from its data
+    (:func:`pfp_rl.data.sources.with_camera_scale`) and every dataset it is tested on must match it, as
+    its flows and the odometry map are in pixels of that camera. None: not recorded (checkpoints from
+    before it was, and models without the odometry map trained on several scales)."""
 
     def __post_init__(self) -> None:
         _positive_ints("data.image_size", tuple(self.image_size))
@@ -77,6 +82,9 @@ class DataConfig:
         require(self.num_commands >= 1, f"data.num_commands must be >= 1, got {self.num_commands}.")
         require(isinstance(self.frame_rate, int) and self.frame_rate >= 1,
                f"data.frame_rate must be a positive int (Hz), got {self.frame_rate!r}.")
+        require(self.metres_per_pixel is None or (isinstance(self.metres_per_pixel, (int, float))
+                                                  and 0.05 <= self.metres_per_pixel <= 10),
+                f"data.metres_per_pixel must be None or a number in [0.05, 10], got {self.metres_per_pixel!r}.")
 
     @property
     def sequence_length(self) -> int:
@@ -341,6 +349,9 @@ class TrainConfig:
     grad_clip: float = 5.0
     pretrain_steps: int = 0
     """Single-frame perception pre-training steps before the encoder is frozen (0 = skip)."""
+    pretrain_lr: float | None = None
+    """Adam's lr in perception pre-training (None: ``lr``). The shipped recipe pre-trains at 1e-3 and then
+    trains at 3e-4, in one run."""
     eval_every: int = 500
     checkpoint_every: int = 500
     log_every: int = 50
@@ -352,6 +363,8 @@ class TrainConfig:
             require(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}.")
         require(self.grad_clip > 0, f"train.grad_clip must be > 0, got {self.grad_clip}.")
         require(self.pretrain_steps >= 0, f"train.pretrain_steps must be >= 0, got {self.pretrain_steps}.")
+        require(self.pretrain_lr is None or self.pretrain_lr > 0,
+                f"train.pretrain_lr must be None (train.lr) or > 0, got {self.pretrain_lr}.")
 
 
 __all__ = ["PRESETS", "TEMPORAL_BLOCK_ABLATIONS", "TEMPORAL_MODELS", "ControlConfig", "DataConfig", "DecoderConfig",

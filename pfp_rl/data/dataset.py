@@ -142,6 +142,9 @@ def read_manifest(path: Path) -> dict:
     """The manifest of the dataset folder ``path``, checked: valid JSON, an object, with every key a loader
     needs and consistent counts; a ValueError naming the file and what is wrong otherwise."""
     file = Path(path) / MANIFEST
+    if not file.exists():
+        raise FileNotFoundError(f"No expert dataset at {str(path)!r}: {MANIFEST} is missing. "
+                                "Collect one with `pfp-rl collect --out PATH`.")
     try:
         manifest = json.loads(file.read_text())
     except json.JSONDecodeError as error:
@@ -380,9 +383,6 @@ def _collect_into(path: Path, old: dict | None, settings: dict, scenario: str, e
 def load_expert_data(path: str | os.PathLike, *, sampler=None) -> tuple[TensorDictReplayBuffer, dict]:
     """Reload a dataset: (``TensorDictReplayBuffer`` on its ``LazyMemmapStorage``, manifest dict)."""
     path = Path(path)
-    if not (path / MANIFEST).exists():
-        raise FileNotFoundError(f"No expert dataset at {str(path)!r}: {MANIFEST} is missing. "
-                                "Collect one with `pfp-rl collect --out PATH`.")
     manifest = read_manifest(path)
     frames = manifest["frames"]
     try:

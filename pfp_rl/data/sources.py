@@ -20,7 +20,7 @@ from tensordict import TensorDictBase
 from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 
-__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches"]
+__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches", "camera_scale", "with_camera_scale"]
 
 Paths = str | os.PathLike | Sequence[str | os.PathLike]
 
@@ -35,9 +35,10 @@ class Dataset:
 
 
 def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset",
-                  sequence_length: int | None = None) -> None:
+                  sequence_length: int | None = None, check_scale: bool = True) -> None:
     """Raise a ValueError saying what to change when a dataset cannot train or test ``config``
-    (with windows of ``sequence_length`` frames, default ``S = T + N_f``)."""
+    (with windows of ``sequence_length`` frames, default ``S = T + N_f``). ``check_scale=False`` accepts
+    another camera scale than the config's ``data.metres_per_pixel``, to measure what that costs."""
     data = config.data
     needed = sequence_length or data.sequence_length
     size = tuple(manifest.get("image_size", ()))
@@ -60,6 +61,13 @@ def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset
             f"{data.frame_rate} Hz, so its horizons would mean other times. Collect with `pfp-rl collect "
             f"--frame-rate {data.frame_rate}`, or train a config with data.frame_rate={rate}."
         )
+    scale = manifest.get("metres_per_pixel")
+    if check_scale and data.metres_per_pixel is not None and not _same_scale(scale, data.metres_per_pixel):
+        raise ValueError(
+            f"{path} was collected at {scale} m/px but the model ({config.name!r}) learnt from a camera of "
+            f"data.metres_per_pixel = {data.metres_per_pixel} m/px; its flows and odometry are in pixels of "
+            f"that camera. Collect with `pfp-rl collect --metres-per-pixel {data.metres_per_pixel}`."
+        )
     commands = manifest.get("commands", [])
     if len(commands) > data.num_commands:
         raise ValueError(
@@ -78,28 +86,73 @@ def check_dataset(manifest: dict, config: PFPConfig, *, path: str = "the dataset
         )
 
 
-def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | None = None) -> list[Dataset]:
-    """Load and check each dataset folder (one path or several) for windows of ``sequence_length``
-    frames (default ``S = T + N_f``)."""
-    from pfp_rl.data.dataset import load_expert_data
+def _same_scale(a: float | None, b: float) -> bool:
+    return a is not None and abs(a - b) <= 1e-6 * b
 
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
+
+def _as_list(paths: Paths) -> list[Path]:
+    paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     if not paths:
         raise ValueError("No dataset given; pass at least one folder written by `pfp-rl collect`.")
+    return [Path(p) for p in paths]
+
+
+def camera_scale(paths: Paths) -> float | None:
+    """The metres per pixel all the datasets at ``paths`` share, or None when they differ.
+
+    Examples:
+        >>> camera_scale([])
+        Traceback (most recent call last):
+        ...
+        ValueError: No dataset given; pass at least one folder written by `pfp-rl collect`.
+    """
+    from pfp_rl.data.dataset import read_manifest
+
+    scales = {read_manifest(path).get("metres_per_pixel") for path in _as_list(paths)}
+    return scales.pop() if len(scales) == 1 else None
+
+
+def with_camera_scale(config: PFPConfig, paths: Paths) -> PFPConfig:
+    """``config`` with ``data.metres_per_pixel`` recorded from the training data at ``paths``, unless it is set.
+
+    Data of several scales leave it unrecorded (None), which a model with the odometry map cannot learn
+    from: its map turns speed into pixels of one camera, so that is a ValueError.
+    """
+    from pfp_rl.data.dataset import read_manifest
+
+    if config.data.metres_per_pixel is not None:
+        return config
+    scale = camera_scale(paths)
+    if scale is None and config.decoder.odometry:
+        scales = {str(p): read_manifest(p).get("metres_per_pixel") for p in _as_list(paths)}
+        raise ValueError(
+            f"The training data mix camera scales ({scales}, metres per pixel), but decoder.odometry turns "
+            f"speed into pixels of one camera. Collect every scenario at one scale (`pfp-rl collect "
+            f"--metres-per-pixel M`), or set decoder.odometry=false."
+        )
+    return config.replace(data={"metres_per_pixel": scale})
+
+
+def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | None = None,
+                  check_scale: bool = True) -> list[Dataset]:
+    """Load and check each dataset folder (one path or several) for windows of ``sequence_length``
+    frames (default ``S = T + N_f``); ``check_scale`` as in :func:`check_dataset`."""
+    from pfp_rl.data.dataset import load_expert_data
+
     datasets = []
-    for path in map(Path, paths):
+    for path in _as_list(paths):
         buffer, manifest = load_expert_data(path)
-        check_dataset(manifest, config, path=str(path), sequence_length=sequence_length)
+        check_dataset(manifest, config, path=str(path), sequence_length=sequence_length, check_scale=check_scale)
         datasets.append(Dataset(path, manifest, buffer.storage))
     return datasets
 
 
 def fixed_batches(paths: Paths | list[Dataset], config: PFPConfig, *, sequences: int, batch_size: int,
-                  seed: int = 1234, balanced: bool = False) -> list[TensorDictBase]:
-    """A reproducible list of ``ceil(sequences / batch_size)`` evaluation batches (uniform windows)."""
+                  seed: int = 1234, balanced: bool = False, check_scale: bool = True) -> list[TensorDictBase]:
+    """A reproducible list of ``ceil(sequences / batch_size)`` evaluation batches (uniform windows);
+    ``check_scale`` as in :func:`check_dataset`."""
     datasets = paths if isinstance(paths, list) and paths and isinstance(paths[0], Dataset) else \
-        open_datasets(paths, config)  # type: ignore[arg-type]
+        open_datasets(paths, config, check_scale=check_scale)  # type: ignore[arg-type]
     source = SequenceSampler(datasets, sequence_length=config.data.sequence_length, batch_size=batch_size,
                              present_index=config.data.present_index, balanced=balanced)
     state = torch.get_rng_state()

@@ -93,7 +93,7 @@ def make_policy(name: PolicyName, model: PFPModel | None, env, *, planner: str =
 def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PFPModel | None = None,
           scenario: str = "highway", episodes: int = 1, seed: int = 0, max_steps: int | None = None,
           command: str | None = None, planner: str = "cem", image_size: tuple[int, int] = (64, 64),
-          video_dir: str | Path | None = None, video_episodes: int = 1, **planner_kwargs) -> list[EpisodeResult]:
+          metres_per_pixel: float | None = None, video_dir: str | Path | None = None, video_episodes: int = 1, **planner_kwargs) -> list[EpisodeResult]:
     """Run ``episodes`` closed-loop episodes of ``policy`` and return their metrics.
 
     Args:
@@ -104,6 +104,8 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
         scenario, seed, command: the highway env's (``make_highway_env``); episode k uses seed + k.
         max_steps: cap on steps per episode (default: the scenario's time limit).
         image_size: view size when there is no model (else the model's).
+        metres_per_pixel: view scale (default: the scenario's, as `pfp-rl collect` records expert data;
+            the control head of a policy learns from each scenario at the scale of its data).
         video_dir: write ``{policy}_{scenario}_ep{k}.gif`` for the first ``video_episodes`` episodes.
     """
     if episodes < 1:
@@ -116,7 +118,8 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
     if command is None and policy != "expert" and scenario in ("highway", "merge", "racetrack"):
         command = "straight"  # a policy-driven ego keeps its lane unless told otherwise
     env = with_init_tracker(make_highway_env(scenario, image_size=image_size, frame_rate=frame_rate, seed=seed,
-                                             expert=policy == "expert", command=command))
+                                             metres_per_pixel=metres_per_pixel, expert=policy == "expert",
+                                             command=command))
     session = env.base_env.session
     reward = SceneReward.from_bev_spec(session.spec) if model is not None else None
     actor = make_policy(policy, model, env, planner=planner, reward=reward, **planner_kwargs)

@@ -109,12 +109,14 @@ def fit_control_head(model: PFPModel, data: Paths, *, steps: int, batch_size: in
     cfg = model.config
     length = control_windows(model)
     batch_size = batch_size or cfg.train.batch_size
-    source = SequenceSampler(open_datasets(data, cfg, sequence_length=length), sequence_length=length,
-                             batch_size=batch_size, present_index=model.io.data.present_index)
+    # the head reads the features of any camera scale: DAgger data keep each scenario's own
+    source = SequenceSampler(open_datasets(data, cfg, sequence_length=length, check_scale=False),
+                             sequence_length=length, batch_size=batch_size, present_index=model.io.data.present_index)
     heldout = []
     if eval_data is not None:
-        held = SequenceSampler(open_datasets(eval_data, cfg, sequence_length=length), sequence_length=length,
-                               batch_size=batch_size, present_index=model.io.data.present_index, balanced=False)
+        held = SequenceSampler(open_datasets(eval_data, cfg, sequence_length=length, check_scale=False),
+                               sequence_length=length, batch_size=batch_size, present_index=model.io.data.present_index,
+                               balanced=False)
         state = torch.get_rng_state()
         torch.manual_seed(1234)
         heldout = [held() for _ in range(math.ceil(eval_sequences / batch_size))]

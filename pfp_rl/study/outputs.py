@@ -73,7 +73,8 @@ def run_driving(settings: StudySettings, out: Path, done: dict[str, dict]) -> di
         for scenario in STUDY_SCENARIOS:
             runs = drive(policy, checkpoint=checkpoint, scenario=scenario, episodes=episodes,
                          seed=settings.seed + DRIVE_SEED_OFFSET, max_steps=settings.drive_max_steps,
-                         image_size=tuple(settings.base_config().data.image_size), **planner_kwargs)
+                         image_size=tuple(settings.base_config().data.image_size),
+                         metres_per_pixel=settings.metres_per_pixel, **planner_kwargs)
             per_scenario[scenario] = {"summary": summarize(runs), "episodes": [dataclasses.asdict(e) for e in runs]}
         results[policy] = finite({"policy": policy, "variant": variant, "scenarios": per_scenario,
                                    "seconds": time.monotonic() - start})

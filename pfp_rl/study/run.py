@@ -82,7 +82,7 @@ def _collect(path: Path, scenario: str, episodes: int, *, seed: int, settings: S
     elif path.exists():  # killed before its first episode was written: nothing to keep
         shutil.rmtree(path)
     return collect_until(path, scenario, episodes, seed=seed, image_size=image_size, duration=settings.duration,
-                         workers=settings.workers, progress=False)
+                         metres_per_pixel=settings.metres_per_pixel, workers=settings.workers, progress=False)
 
 
 def prepare_data(settings: StudySettings, root: Path, config: PFPConfig) -> dict[str, dict[str, dict]]:

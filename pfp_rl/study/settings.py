@@ -49,6 +49,9 @@ class StudySettings:
     """Latent samples per test window (best-of-N, DDM)."""
     duration: float | None = None
     """Episode time limit of collection in seconds (default: each scenario's)."""
+    metres_per_pixel: float = 0.75
+    """One camera scale for every scenario, in collection and in driving (the scenarios' defaults differ:
+    highway 1.0, junctions 0.75), as the odometry map is in pixels of one camera."""
     drive_episodes: int = 3
     """Closed-loop episodes per scenario of the expert and the imitation policy."""
     planner_episodes: int = 2
@@ -104,7 +107,7 @@ class StudySettings:
                  "checkpoint_every": max(1, min(every, 100)), "log_every": max(1, min(every, 25))}
         if self.batch_size is not None:
             train["batch_size"] = self.batch_size
-        return cfg.replace(train=train)
+        return cfg.replace(train=train, data={"metres_per_pixel": self.metres_per_pixel})
 
     def selected(self) -> list[Variant]:
         variants = study_variants()

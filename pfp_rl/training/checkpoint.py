@@ -295,11 +295,23 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
     model.freeze_perception()
 
 
-def export_weights(source: str | os.PathLike, target: str | os.PathLike) -> Path:
+def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
+                   metres_per_pixel: float | None = None) -> Path:
     """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
-    for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``."""
+    for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``.
+
+    ``metres_per_pixel`` records the camera scale (``data.metres_per_pixel``) of a run trained before
+    training recorded it; a checkpoint that recorded another one is a CheckpointError.
+    """
     payload = load_checkpoint(source, map_location="cpu")
     model = load_model(source)
+    if metres_per_pixel is not None:
+        recorded = model.config.data.metres_per_pixel
+        if recorded is not None and recorded != metres_per_pixel:
+            raise CheckpointError(f"{source} recorded a camera of {recorded} m/px; it cannot be exported as "
+                                  f"{metres_per_pixel} m/px.")
+        config = model.config.replace(data={"metres_per_pixel": metres_per_pixel})
+        model = PFPModel(config, model.parts, model.latent_source).eval()
     extra = {k: v for k, v in payload["extra"].items() if k == "perception_frozen"}
     path = save_checkpoint(target, model=model, step=payload["step"], rng=False,
                            extra={**extra, "exported_from": str(source)})

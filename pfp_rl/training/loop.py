@@ -258,6 +258,17 @@ def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_
     return sample, eval_batches
 
 
+def _with_recorded_scale(config: PFPConfig, data, ckpt_path: Path, *, resume: bool) -> PFPConfig:
+    """``config`` with its training data's camera scale recorded (``data.metres_per_pixel``,
+    :func:`~pfp_rl.data.sources.with_camera_scale`); a resumed run keeps the one its checkpoint recorded."""
+    from pfp_rl.data.sources import with_camera_scale
+
+    if resume and ckpt_path.exists() and config.data.metres_per_pixel is None:
+        stored = checkpoint_config(load_checkpoint(ckpt_path, map_location="cpu"), source=str(ckpt_path))
+        return config.replace(data={"metres_per_pixel": stored.data.metres_per_pixel})
+    return with_camera_scale(config, data)
+
+
 def _model_to_train(config: PFPConfig, info: DistInfo, ckpt_path: Path, *, resume: bool
                     ) -> tuple[PFPModel, dict | None]:
     """The model, with the checkpoint's weights when resuming (and that checkpoint's payload, else None)."""
@@ -300,7 +311,7 @@ def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, paylo
 
     _reseed(step_seed(tc.seed, info.rank, 0, phase=1))
     # Every rank pre-trains on its own batches; rank 0's weights are then broadcast.
-    pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.lr, grad_clip=tc.grad_clip,
+    pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.pretrain_lr or tc.lr, grad_clip=tc.grad_clip,
                         device=info.device, callback=on_step, eval_batches=eval_batches if info.is_main else None,
                         eval_every=tc.eval_every)
     bar.close()
@@ -364,8 +375,10 @@ def _optimise(train_loss, batch: TensorDictBase, optimizer: torch.optim.Optimize
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
            eval_sequences: int, compile: bool, perception_from) -> TrainResult:
-    tc, device, main = config.train, info.device, info.is_main
     ckpt_path = out / "checkpoints" / "latest.pt"
+    if sample is None and data is not None:
+        config = _with_recorded_scale(config, data, ckpt_path, resume=resume)
+    tc, device, main = config.train, info.device, info.is_main
     model, payload = _model_to_train(config, info, ckpt_path, resume=resume)
     sample, eval_batches = _open_data(config, info, data, eval_data, sample, eval_batches, eval_sequences)
     if main:

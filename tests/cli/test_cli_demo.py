@@ -47,6 +47,7 @@ def test_set_parses_a_bool_field_as_a_bool(text, expected):
     ("train.lr=fast", r"train.lr='fast': expected a number"),
     ("future.layers=2.5", r"future.layers='2.5': expected an int"),
     ("dynamics.channels=[8, x]", r"dynamics.channels='\[8, x\]': expected integers"),
+    ("data.metres_per_pixel=wide", r"data.metres_per_pixel='wide': expected a number"),
 ])
 def test_set_refuses_a_value_of_the_wrong_type_naming_field_value_and_type(item, match):
     with pytest.raises(ValueError, match=match):
@@ -58,6 +59,12 @@ def test_set_parses_numbers_and_tuples_to_the_field_types():
                                                       "control.trunk=[32]"])
     assert cfg.train.lr == 3e-4 and cfg.future.layers == 2 and cfg.dynamics.channels == (8, 16)
     assert cfg.control.trunk == (32,)
+
+
+def test_set_parses_an_optional_field_as_its_type_or_none():
+    cfg = parse_overrides(PFPConfig.preset("debug"), ["data.metres_per_pixel=0.75", "train.pretrain_lr=1e-3"])
+    assert (cfg.data.metres_per_pixel, cfg.train.pretrain_lr) == (0.75, 1e-3)
+    assert parse_overrides(cfg, ["data.metres_per_pixel=None"]).data.metres_per_pixel is None
 
 
 @pytest.fixture(scope="module")

@@ -63,6 +63,12 @@ def test_control_horizon_bounds():
         PFPConfig.preset("debug").replace(data={"control_horizon": 9})
 
 
+def test_camera_scale_is_none_or_a_plausible_number():
+    assert PFPConfig.preset("cpu").data.metres_per_pixel is None  # training records it from its data
+    with pytest.raises(ValueError, match=r"data.metres_per_pixel must be None or a number in \[0.05, 10\], got 0"):
+        PFPConfig.preset("debug").replace(data={"metres_per_pixel": 0})
+
+
 def test_from_dict_rejects_unknown_fields():
     d = PFPConfig.preset("debug").to_dict()
     d["loss"]["lambda_gan"] = 1.0

@@ -54,6 +54,24 @@ def test_drive_runs_on_every_scenario_it_offers(scenario, checkpoint):
         assert results[0].scenario == scenario and results[0].steps == 3, (policy, results)
 
 
+def test_drive_views_the_scene_at_the_scale_asked_for(monkeypatch):
+    # the study drives every scenario at its one camera scale, not at each scenario's default
+    import pfp_rl.evaluation.drive as driving
+
+    views = []
+
+    def recording(*args, **kwargs):
+        env = make_highway_env(*args, **kwargs)
+        views.append(env.session.spec.metres_per_pixel)
+        return env
+
+    make_highway_env = driving.make_highway_env
+    monkeypatch.setattr(driving, "make_highway_env", recording)
+    drive("expert", scenario="highway", episodes=1, max_steps=1, image_size=(32, 32), metres_per_pixel=0.75)
+    drive("expert", scenario="highway", episodes=1, max_steps=1, image_size=(32, 32))
+    assert views == [0.75, SCENARIOS["highway"].metres_per_pixel] == [0.75, 1.0]
+
+
 def test_policies_that_need_a_model_say_so():
     with pytest.raises(ValueError, match="--checkpoint"):
         drive("imitation", episodes=1, max_steps=1)

@@ -185,3 +185,15 @@ def test_exported_weights_load_like_the_checkpoint_without_optimiser(tmp_path):
     assert payload["optimizer"] is None and payload["rng"] is None and payload["step"] == 7
     assert payload["extra"]["perception_frozen"] and target.stat().st_size < source.stat().st_size
     assert weights_digest(load_model(target)) == weights_digest(load_model(source))
+
+
+def test_export_records_the_camera_scale_of_a_run_from_before_training_recorded_it(tmp_path):
+    from pfp_rl.training.checkpoint import export_weights
+    from pfp_rl.training.distributed import weights_digest
+
+    source = save_checkpoint(tmp_path / "run.pt", model=build_model("debug"), step=1)
+    target = export_weights(source, tmp_path / "shipped.pt", metres_per_pixel=0.75)
+    assert load_model(target).config.data.metres_per_pixel == 0.75
+    assert weights_digest(load_model(target)) == weights_digest(load_model(source))
+    with pytest.raises(CheckpointError, match=r"recorded a camera of 0.75 m/px; it cannot be exported as 1.0 m/px"):
+        export_weights(target, tmp_path / "other.pt", metres_per_pixel=1.0)

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from pfp_rl.config import PFPConfig
-from pfp_rl.data.sources import check_dataset
+from pfp_rl.data.sources import camera_scale, check_dataset, with_camera_scale
 from pfp_rl.data.synthetic import random_batch, random_sampler
 from pfp_rl.models import build_model
 from pfp_rl.training.checkpoint import PERCEPTION_CHECKPOINT, CheckpointError, load_checkpoint, load_model
@@ -82,6 +82,21 @@ def test_a_second_run_starts_from_the_first_runs_pretrained_perception(tmp_path)
     for x, y in ((x, y) for one, two in pairs for x, y in zip(one.parameters(), two.parameters())):
         assert torch.equal(x, y) and not y.requires_grad
     assert not (tmp_path / "second" / "logs" / "scalars" / "pretrain").exists()  # no pre-training of its own
+
+
+def test_pretraining_steps_at_its_own_learning_rate(tmp_path):
+    cfg = _config(pretrain_steps=2, steps=1, lr=1e-2).replace(decoder={"present_path": "warp", "pinned_class": 4})
+    torch.manual_seed(cfg.train.seed)
+    start = build_model(cfg).parts["perception"].semantic.state_dict()
+
+    def moved(config, name):  # largest change of a perception weight over the pre-training
+        _train(config, tmp_path / name)
+        trained = load_model(tmp_path / name / "checkpoints" / PERCEPTION_CHECKPOINT).parts["perception"].semantic
+        return max((v.float() - start[k].float()).abs().max().item() for k, v in trained.state_dict().items()
+                   if v.is_floating_point() and "running" not in k)
+
+    # Adam moves each weight by about lr per step: 2 steps at 1e-2 against 2 at 1e-6
+    assert moved(cfg, "at_lr") > 1e-3 > 1e-5 > moved(cfg.replace(train={"pretrain_lr": 1e-6}), "at_pretrain_lr")
 
 
 def test_perception_from_a_run_without_pretraining_is_a_clear_error(tmp_path):
@@ -203,6 +218,38 @@ def test_incompatible_data_is_a_clear_error(change, match):
     check_dataset(_MANIFEST, PFPConfig.preset("debug"))
 
 
+def test_data_of_another_camera_scale_is_a_clear_error():
+    # the odometry map and every flow are in pixels of the camera the model learnt from
+    cfg = PFPConfig.preset("debug").replace(data={"metres_per_pixel": 0.75})
+    with pytest.raises(ValueError, match=r"collected at 1.0 m/px .*of data.metres_per_pixel = 0.75 m/px.*"
+                                         r"--metres-per-pixel 0.75"):
+        check_dataset({**_MANIFEST, "metres_per_pixel": 1.0}, cfg, path="data/x")
+    check_dataset({**_MANIFEST, "metres_per_pixel": 0.75}, cfg)
+    check_dataset({**_MANIFEST, "metres_per_pixel": 1.0}, cfg, check_scale=False)  # what a report measures
+    check_dataset({**_MANIFEST, "metres_per_pixel": 1.0}, PFPConfig.preset("debug"))  # not recorded: not checked
+
+
+def _manifest_only(root: Path, name: str, scale: float) -> Path:
+    (root / name).mkdir()
+    (root / name / "manifest.json").write_text(json.dumps(
+        {**_MANIFEST, "scenario": name, "episodes": 2, "seeds": [0, 1], "capacity": 40, "metres_per_pixel": scale}))
+    return root / name
+
+
+def test_training_records_one_camera_scale_and_refuses_a_mix_for_the_odometry_map(tmp_path):
+    junction, roundabout = _manifest_only(tmp_path, "j", 0.75), _manifest_only(tmp_path, "r", 0.75)
+    highway = _manifest_only(tmp_path, "h", 1.0)
+    cfg = PFPConfig.preset("debug")
+    assert (camera_scale([junction, roundabout]), camera_scale([junction, highway])) == (0.75, None)
+    assert with_camera_scale(cfg, [junction, roundabout]).data.metres_per_pixel == 0.75
+    assert with_camera_scale(cfg, [junction, highway]).data.metres_per_pixel is None  # no odometry map: allowed
+    odometry = cfg.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    with pytest.raises(ValueError, match=r"mix camera scales .*0.75.*1.0.*--metres-per-pixel M.*odometry=false"):
+        with_camera_scale(odometry, [junction, highway])
+    chosen = cfg.replace(data={"metres_per_pixel": 0.5})
+    assert with_camera_scale(chosen, [junction, highway]) is chosen  # set by the user: kept (and checked on load)
+
+
 def test_missing_data_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="No expert dataset"):
         train(_config(), data=[tmp_path / "missing"], out=tmp_path / "run", progress=False, device="cpu")
@@ -249,11 +296,13 @@ def test_a_fresh_odometry_run_calibrates_once_and_a_resumed_one_keeps_its_fit(tm
     cfg = _config(steps=2).replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
     common = dict(data=[tiny_intersection], out=tmp_path / "run", progress=False, device="cpu", tensorboard=False)
     train(cfg, **common)
-    fitted = load_model(tmp_path / "run" / "checkpoints" / "latest.pt").parts["odometry"].motion.weight
+    trained = load_model(tmp_path / "run" / "checkpoints" / "latest.pt")
+    fitted = trained.parts["odometry"].motion.weight
     manifest = json.loads((tiny_intersection / "manifest.json").read_text())
+    assert trained.config.data.metres_per_pixel == manifest["metres_per_pixel"]  # the data's camera, recorded
     # forward motion scrolls the view by (1 / frame rate) / (metres per pixel) pixels per m/s
     assert fitted[2, 0].item() == pytest.approx(1 / manifest["frame_rate"] / manifest["metres_per_pixel"], rel=0.1)
     log = tmp_path / "run" / "logs" / "scalars" / "calibrate" / "odometry_epe.csv"
     assert len(log.read_text().splitlines()) == 1
-    train(cfg.replace(train={"steps": 3}), resume=True, **common)
+    train(cfg.replace(train={"steps": 3}), resume=True, **common)  # resumes with the scale its checkpoint recorded
     assert len(log.read_text().splitlines()) == 1  # not fitted again: the checkpoint's map goes on training
