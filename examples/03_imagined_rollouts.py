@@ -20,7 +20,7 @@ from tensordict import TensorDict  # noqa: E402
 
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.training.checkpoint import load_model  # noqa: E402
-from pfp_rl.envs import PFPWorldModelEnv, SceneReward, make_highway_env  # noqa: E402
+from pfp_rl.envs import PFPWorldModelEnv, SceneReward, frames_from_transitions, make_highway_env  # noqa: E402
 from pfp_rl.evaluation.palette import colour_classes, legend_handles  # noqa: E402
 from pfp_rl.study import default_checkpoint  # noqa: E402
 
@@ -42,8 +42,9 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
     steps = args.steps or data.future_frames
 
     env = make_highway_env(args.scenario, image_size=data.image_size, expert=True, seed=args.seed)
-    past = env.rollout(data.past_frames, break_when_any_done=False)  # the context: T real frames
-    # the T real frames (and their speed and steering [T, 1], which an odometry model reads), K copies for K latents
+    # the context: T real frames, in the dataset's layout (frame i's speed and steering [T, 1], which an
+    # odometry model reads, are those applied from frame i to i + 1); K copies for K latents
+    past = frames_from_transitions(env.rollout(data.past_frames, break_when_any_done=False))
     context = TensorDict({key: past[key] for key in (keys.PIXELS, keys.SPEED, keys.STEERING)}).expand(args.samples)
 
     torch.manual_seed(args.seed)

@@ -221,6 +221,7 @@ class FutureConfig:
 
 PresentPath = Literal["none", "repeat", "warp"]
 PRESENT_PATHS: tuple[str, ...] = ("none", "repeat", "warp")
+ODOMETRY_CONTROLS: tuple[str, ...] = ("next", "last")
 
 
 @dataclass(frozen=True)
@@ -253,6 +254,13 @@ class DecoderConfig:
     freeze_odometry: bool = False
     """With ``odometry``: the map stays as calibrated before the first step (no gradient); off, it trains
     with the rest of the model."""
+    odometry_controls: str = "next"
+    """With ``odometry``: which frame's speed and steering it reads. ``"last"``: those applied over the last
+    frame (t-1 -> t), known at t: a forecast from what has been observed. ``"next"``: those the ego applies
+    over the coming frame (t -> t+1, a dataset's frame t): its own decision at t, which a driving stack
+    knows once it has decided but an observer does not, so that model is conditioned on the ego's next
+    control (on the tuning windows the shipped ``"next"`` model wins +11.2% over Repeat frame with them and
+    +3.4% when it is given the last ones instead; docs/LEARNING.md)."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
@@ -270,11 +278,19 @@ class DecoderConfig:
         require(not self.pin_segmentation or self.pinned_class >= 0,
                "decoder.pin_segmentation=True keeps the pinned class's logit in place: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
+        require(self.odometry_controls in ODOMETRY_CONTROLS,
+                f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,
                "decoder.freeze_odometry=True keeps the odometry map as calibrated: set decoder.odometry=true too.")
         for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
+
+    @property
+    def odometry_lag(self) -> int:
+        """Frames from the present back to the frame whose controls the odometry reads: 0 (``"next"``) or
+        1 (``"last"``)."""
+        return int(self.odometry_controls == "last")
 
 
 @dataclass(frozen=True)

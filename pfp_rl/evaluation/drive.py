@@ -190,7 +190,9 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
 
     Step s's context is frames s-T+1..s (the first frame repeated before the start); its future
     uses actions s, s+1, ... (the last one repeated past the end). The latent is the present mean.
-    A model with ``decoder.odometry`` also reads each frame's ``odometry``: (speed m/s, steering rad).
+    A model with ``decoder.odometry`` also reads each frame's ``odometry``: (speed m/s, steering rad) as the
+    env observed them at that frame, i.e. applied over the frame before it; the model reads frame i's as a
+    dataset stores them, applied from i to i+1, so row i + 1 stands for frame i (the last row for itself).
 
     Shapes:
         pixels [S, 3, H, W] uint8, actions [S, 2], odometry [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
@@ -211,7 +213,7 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
         sl = slice(lo, min(lo + chunk, n))
         context = TensorDict({keys.PIXELS: pixels[frame_idx[sl]]}, batch_size=[sl.stop - sl.start])
         if model.io.odometry:
-            window = odometry[frame_idx[sl]]  # [chunk, T, 2]
+            window = odometry[(frame_idx[sl] + 1).clamp_max(n - 1)]  # [chunk, T, 2], in the dataset's layout
             context.update({keys.SPEED: window[..., :1], keys.STEERING: window[..., 1:]})
         with set_interaction_type(InteractionType.DETERMINISTIC):
             state = world.reset(context)

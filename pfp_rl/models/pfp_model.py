@@ -297,7 +297,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
-            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"), detach_warp=dec.detach_warp,
+            present_flow=parts.get("present_flow"), odometry=parts.get("odometry"),
+            odometry_frame=data.present_index - dec.odometry_lag, detach_warp=dec.detach_warp,
             pin_segmentation=dec.pin_segmentation)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [

@@ -111,9 +111,12 @@ class PresentAnchoredDecoders(nn.Module):
         present_flow: a flow estimator on frames (t-1, t) (:class:`~pfp_rl.models.flow_estimator.
             FlowEstimator`, pre-trained with the perception): the flow it observes is added to every
             future frame's flow, or None.
-        odometry: the ego's motion over the next frame from its present speed and steering
+        odometry: the ego's motion over the next frame from its speed and steering
             (:class:`~pfp_rl.models.odometry_flow.OdometryFlow`), added to every future frame's flow, or None;
-            the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels.
+            the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels (frame i's: those
+            applied from frame i to i+1, as datasets store them).
+        odometry_frame: whose speed and steering the odometry reads (default t: the ego's next control, its
+            own decision at t; t - 1: the last applied one, known at t; ``decoder.odometry_controls``).
         detach_warp: the warp moves the present along the flow without passing the segmentation and depth
             losses' gradient into it: the flow then learns from the flow labels alone.
         pin_segmentation: the pinned class's logit is the present frame's at every horizon (not warped, not
@@ -133,11 +136,15 @@ class PresentAnchoredDecoders(nn.Module):
     def __init__(self, decoders: FutureDecoders, present_heads: SingleFrameHeads, encoder: PerceptionEncoder, *,
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
-                 odometry: OdometryFlow | None = None, detach_warp: bool = False,
+                 odometry: OdometryFlow | None = None, odometry_frame: int | None = None, detach_warp: bool = False,
                  pin_segmentation: bool = False) -> None:
         super().__init__()
         if pin_segmentation and pinned_class is None:
             raise ValueError("pin_segmentation=True keeps the pinned class's logit in place: pass pinned_class too.")
+        self.odometry_frame = present_index if odometry_frame is None else odometry_frame
+        if not 0 <= self.odometry_frame <= present_index:
+            raise ValueError(f"odometry_frame must be in [0, present_index = {present_index}] (the controls of an "
+                             f"observed frame), got {self.odometry_frame}.")
         self.decoders, self.present_heads, self.rigid_flow = decoders, present_heads, rigid_flow
         self.present_flow, self.odometry = present_flow, odometry
         # The encoder is the model's first stage already: held by reference, not registered a second time,
@@ -177,7 +184,8 @@ class PresentAnchoredDecoders(nn.Module):
         Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
         ([*, 1, H, W]: 1 - p(pinned class), or ones) and ``observed_flow`` ([*, 2, H, W]: the flow the
         estimator saw from t-1 to t plus the odometry's flow of the present frame, or zeros), from pixels
-        [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame t is read).
+        [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame
+        ``odometry_frame``'s are read).
         """
         logits, log_depth = self.present(pixels)
         keep = torch.ones_like(log_depth)
@@ -189,8 +197,8 @@ class PresentAnchoredDecoders(nn.Module):
             if speed is None or steering is None:
                 raise ValueError("This model's flow starts from the ego's odometry (decoder.odometry=True): pass "
                                  "'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
-            t = self.present_index
-            speed, steering = (x[..., t, :].to(observed.dtype) for x in (speed, steering))
+            i = self.odometry_frame
+            speed, steering = (x[..., i, :].to(observed.dtype) for x in (speed, steering))
             observed = observed + self.odometry(speed, steering)
         return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
 

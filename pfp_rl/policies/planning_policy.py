@@ -86,8 +86,10 @@ class PlanningPolicy(HistoryPolicy):
         return tensordict
 
     def _world_context(self, tensordict: TensorDictBase, pixels: torch.Tensor) -> TensorDict:
-        """The frame history, and with ``decoder.odometry`` the env's present speed and steering [*, 1]; the
-        world model reads only the present frame's odometry, so it stands for every frame of the history."""
+        """The frame history, and with ``decoder.odometry`` the env's present speed and steering [*, 1] (those
+        applied over the last frame) for every frame of it: the world model reads one frame's, t - 1's with
+        ``decoder.odometry_controls="last"`` (exactly these), t's with ``"next"`` (the control it is about to
+        choose, which these stand in for)."""
         lead = pixels.shape[:-4]
         context = TensorDict({keys.PIXELS: pixels}, batch_size=lead)
         if self.io.odometry:

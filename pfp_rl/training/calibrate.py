@@ -24,14 +24,17 @@ MOVING_CLASSES = tuple(CLASSES.index(name) for name in ("vehicle", "ego", "obsta
 
 @torch.no_grad()
 def calibrate_odometry(odometry: OdometryFlow, sample: Callable[[], TensorDictBase], *, present_index: int,
-                       batches: int = 16) -> float:
-    """Fit ``odometry`` (a model's ``parts["odometry"]``) to frame ``present_index`` of ``batches`` batches from
-    ``sample``; returns the fit's mean end-point error on the static pixels (pixels).
+                       controls_index: int | None = None, batches: int = 16) -> float:
+    """Fit ``odometry`` (a model's ``parts["odometry"]``) to the flow label of frame ``present_index`` of
+    ``batches`` batches from ``sample``, from the speed and steering of frame ``controls_index`` (default the
+    same frame); returns the fit's mean end-point error on the static pixels (pixels).
 
-    Every frame of a window has its speed, steering and flow label (displacement to the next frame); the
-    present frame's are the ones the model reads.
+    Every frame of a window has its speed, steering and flow label (displacement to the next frame). The
+    model predicts the present frame's flow from the controls it reads: frame t's (``decoder.odometry_controls
+    = "next"``) or frame t-1's (``"last"``).
     """
     t = present_index
+    c = t if controls_index is None else controls_index
     speed, steering, flow, static = [], [], [], []
     for _ in range(batches):
         batch = sample()
@@ -39,8 +42,8 @@ def calibrate_odometry(odometry: OdometryFlow, sample: Callable[[], TensorDictBa
         moving = torch.zeros_like(seg, dtype=torch.bool)
         for k in MOVING_CLASSES:
             moving |= seg == k
-        speed.append(batch.get(keys.SPEED)[:, t])
-        steering.append(batch.get(keys.STEERING)[:, t])
+        speed.append(batch.get(keys.SPEED)[:, c])
+        steering.append(batch.get(keys.STEERING)[:, c])
         flow.append(batch.get(keys.FLOW)[:, t].float())
         static.append(batch.get(keys.FLOW_VALID)[:, t, 0].bool() & ~moving & (seg >= 0))
     device = odometry.motion.weight.device
