@@ -137,3 +137,27 @@ def test_an_odometry_model_imagines_along_an_episode_and_plans_from_the_env_spee
     results = drive("plan", checkpoint=path, scenario="highway", episodes=1, max_steps=2, video_dir=tmp_path,
                     num_candidates=6, top_k=2, optim_steps=1)
     assert results[0].steps == 2 and (tmp_path / "plan_highway_ep0.gif").stat().st_size > 0
+
+
+@pytest.mark.parametrize("controls, read", [("last", 0), ("next", 1)])
+def test_imagine_along_reads_the_controls_the_model_was_trained_on(controls, read):
+    # row s of an episode's odometry is what the env observed at frame s: applied over s-1 -> s. A "last"
+    # model imagining from step s reads that row; a "next" model reads row s + 1, the control then taken.
+    config = CFG.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                                  "odometry_controls": controls})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, -0.04], [0.0, -0.7], [0.27, 0.0]]))
+    head = model.parts["present_heads"].segmentation.head  # untrained: one class everywhere, unless sharpened
+    head.bias.data.zero_()
+    head.weight.data.mul_(50)
+    h, w = config.data.image_size
+    pixels = torch.randint(0, 255, (6, 3, h, w), dtype=torch.uint8)
+    odometry = torch.tensor([[3.0, 0.0]]).repeat(6, 1)
+    s = 3
+    base = imagine_along(model, pixels, torch.zeros(6, 2), odometry=odometry)[s]
+    for row in (s, s + 1):
+        changed = odometry.clone()
+        changed[row] = torch.tensor([9.0, 0.2])
+        moved = not torch.equal(imagine_along(model, pixels, torch.zeros(6, 2), odometry=changed)[s], base)
+        assert moved == (row == s + read), (controls, row)

@@ -53,9 +53,9 @@ def test_calibration_refuses_frames_without_static_pixels():
         OdometryFlow(output_size=SIZE).calibrate_(speed, steering, flow, torch.zeros(3, *SIZE, dtype=torch.bool))
 
 
-def _odometry_model(odometry_map: torch.Tensor | None = None):
+def _odometry_model(odometry_map: torch.Tensor | None = None, controls: str = "next"):
     config = PFPConfig.preset("debug").replace(
-        decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+        decoder={"present_path": "warp", "pinned_class": 4, "odometry": True, "odometry_controls": controls})
     torch.manual_seed(0)
     model = build_model(config).eval()
     if odometry_map is not None:
@@ -91,6 +91,39 @@ def test_the_odometry_path_reads_the_present_frame_only():
         present = batch.clone()
         present["speed"][:, t] += 5.0
         assert not torch.allclose(model(present)["prediction", "flow"], reference)
+
+
+def test_with_the_last_controls_the_odometry_reads_frame_t_minus_1_only():
+    # frame i's speed and steering are those applied from i to i+1: the ones of t are the ego's next
+    # decision, not known at t; "last" reads t-1's, which brought the ego to the present frame
+    model, config = _odometry_model(TRUE_MAP, controls="last")
+    batch = random_batch(config, 2)
+    t = config.data.present_index
+    with torch.no_grad():
+        flow = model(batch.clone())["prediction", "flow"]
+        keep = model.present_path.anchor(batch["pixels"], batch["speed"], batch["steering"])["keep"]
+        expected = rigid_flow_field(odometry_features(batch["speed"][:, t - 1], batch["steering"][:, t - 1])
+                                    @ TRUE_MAP.T, tuple(config.data.image_size)) * keep
+        torch.testing.assert_close(flow[:, 0], expected)
+        next_control = batch.clone()
+        next_control["speed"][:, t:] += 5.0
+        next_control["steering"][:, t:] = 0.3
+        assert torch.equal(model(next_control)["prediction", "flow"], flow)
+
+
+LAST = {"present_path": "warp", "pinned_class": 4, "odometry": True, "odometry_controls": "last"}
+
+
+@pytest.mark.parametrize("change, match", [
+    (dict(decoder={**LAST, "odometry_controls": "now"}), r"Unknown decoder.odometry_controls 'now'; expected one of"),
+    (dict(decoder=LAST, data={"past_frames": 1, "control_horizon": 1}),
+     r"odometry_controls='last' reads frame t-1's .*data.past_frames >= 2, got 1"),
+])
+def test_the_controls_the_odometry_reads_are_checked(change, match):
+    with pytest.raises(ValueError, match=match):
+        PFPConfig.preset("debug").replace(**change)
+    assert PFPConfig.preset("debug").replace(decoder=LAST).decoder.odometry_lag == 1
+    assert PFPConfig.preset("debug").decoder.odometry_lag == 0  # "next", as models from before the option
 
 
 def test_an_odometry_model_says_what_it_needs_without_speed():

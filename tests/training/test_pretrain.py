@@ -54,3 +54,20 @@ def test_the_odometry_calibration_on_real_frames_finds_the_frame_rate_over_the_p
     expected = 1 / manifest["frame_rate"] / manifest["metres_per_pixel"]
     assert forward == pytest.approx(expected, rel=0.1), (forward, expected)
     assert error < 0.5
+
+
+def test_the_flow_of_frame_t_is_fitted_from_the_controls_the_model_reads(tiny_intersection):
+    # a dataset's frame t holds the speed and steering applied from t to t+1, the motion its flow label
+    # measures: they fit it better than frame t-1's (the last ones known at t, decoder.odometry_controls="last")
+    from pfp_rl.training.calibrate import calibrate_odometry
+
+    cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    t = cfg.data.present_index
+    errors = {}
+    for name, frame in (("next", t), ("last", t - 1)):
+        torch.manual_seed(0)
+        sample = SequenceSampler(open_datasets([tiny_intersection], cfg), sequence_length=cfg.data.sequence_length,
+                                 batch_size=8, present_index=t, balanced=False)
+        errors[name] = calibrate_odometry(build_model(cfg).parts["odometry"], sample, present_index=t,
+                                          controls_index=frame, batches=4)
+    assert errors["next"] < errors["last"], errors
