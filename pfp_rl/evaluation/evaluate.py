@@ -185,6 +185,7 @@ def evaluate(
         "config": io.name,
         "temporal_model": io.temporal_model,
         "probabilistic": io.probabilistic,
+        "odometry_controls": model.config.decoder.odometry_controls if io.odometry else None,
         "sequences": sequences,
         "num_samples": num_samples,
         "horizons": list(range(1, n_f + 1)),
@@ -285,6 +286,17 @@ def _check_batch(batch: TensorDictBase, data: DataConfig) -> None:
 _LABELS = {**BASELINE_LABELS, "sample": "Ours (sample)", "mean_latent": "Ours (mean latent)"}
 
 
+INPUTS = {
+    None: "The model reads images only.",
+    "last": "Beside the images the model reads the ego's speed and steering applied over the last frame "
+            "(t-1 -> t), known at t.",
+    "next": "Beside the images the model reads the ego's speed and steering over the next frame (t -> t+1): "
+            "its own decision at t, so these futures are conditioned on the ego's next control, which "
+            "Repeat frame does not know.",
+}
+"""What a report says of the inputs (``decoder.odometry_controls``, None without the odometry)."""
+
+
 def _method_label(name: str) -> str:
     if name.startswith("best_of_"):
         return f"Ours (best of {name.removeprefix('best_of_')})"
@@ -311,7 +323,8 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
         f"{report['sequences']} held-out sequences, {report['num_samples']} latent samples each, "
         f"horizons 1..{len(report['horizons'])} ({1 / rate:.1f} s .. {len(report['horizons']) / rate:.1f} s)."
         + (f" Present-distribution entropy {report['present_entropy']['mean']:.2f} ± "
-           f"{report['present_entropy']['std']:.2f} nats." if report.get("present_entropy") else ""),
+           f"{report['present_entropy']['std']:.2f} nats." if report.get("present_entropy") else "")
+        + f" {INPUTS[report.get('odometry_controls')]}",
         "",
         "## Table 1: future prediction (mean over the future frames)",
         "",

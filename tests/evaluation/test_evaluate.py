@@ -170,3 +170,13 @@ def test_the_same_seed_gives_the_same_report_and_leaves_the_global_rng_alone(tin
     assert json.dumps(first, sort_keys=True) == json.dumps(second, sort_keys=True)
     other = evaluate_checkpoint(checkpoint, tiny_intersection, sequences=4, batch_size=2, num_samples=2, seed=6)
     assert other["perception"]["sample"] != first["perception"]["sample"]
+
+
+@pytest.mark.parametrize("controls, says", [(None, "reads images only"), ("last", "applied over the last frame"),
+                                            ("next", "conditioned on the ego's next control")])
+def test_the_report_says_which_controls_the_model_reads(controls, says):
+    odometry = {} if controls is None else {"present_path": "warp", "pinned_class": 4, "odometry": True,
+                                            "odometry_controls": controls}
+    cfg = CFG.replace(decoder=odometry)
+    report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)
+    assert report["odometry_controls"] == controls and says in format_markdown(report)
