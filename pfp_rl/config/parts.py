@@ -259,8 +259,8 @@ class DecoderConfig:
     frame (t-1 -> t), known at t: a forecast from what has been observed. ``"next"``: those the ego applies
     over the coming frame (t -> t+1, a dataset's frame t): its own decision at t, which a driving stack
     knows once it has decided but an observer does not, so that model is conditioned on the ego's next
-    control (on the tuning windows the shipped ``"next"`` model wins +11.2% over Repeat frame with them and
-    +3.4% when it is given the last ones instead; docs/LEARNING.md)."""
+    control (on the tuning windows the ``"next"`` model shipped on 2026-12-18 wins +8.4% over Repeat frame
+    with them and +2.0% when it is given the last ones instead; docs/LEARNING.md)."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
