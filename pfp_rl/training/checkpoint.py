@@ -296,22 +296,29 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
 
 
 def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
-                   metres_per_pixel: float | None = None) -> Path:
+                   metres_per_pixel: float | None = None, odometry_controls: str | None = None) -> Path:
     """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
     for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``.
 
-    ``metres_per_pixel`` records the camera scale (``data.metres_per_pixel``) of a run trained before
-    training recorded it; a checkpoint that recorded another one is a CheckpointError.
+    Two settings that change no weight can be set on the copy: ``metres_per_pixel`` records the camera scale
+    (``data.metres_per_pixel``) of a run trained before training recorded it (a checkpoint that recorded
+    another one is a CheckpointError), and ``odometry_controls`` (``decoder.odometry_controls``) picks which
+    frame's controls the odometry reads, e.g. ``"last"`` to deploy a model trained on the next ones as a
+    forecaster that knows only what has been applied.
     """
     payload = load_checkpoint(source, map_location="cpu")
     model = load_model(source)
+    changes: dict[str, dict[str, Any]] = {}
     if metres_per_pixel is not None:
         recorded = model.config.data.metres_per_pixel
         if recorded is not None and recorded != metres_per_pixel:
             raise CheckpointError(f"{source} recorded a camera of {recorded} m/px; it cannot be exported as "
                                   f"{metres_per_pixel} m/px.")
-        config = model.config.replace(data={"metres_per_pixel": metres_per_pixel})
-        model = PFPModel(config, model.parts, model.latent_source).eval()
+        changes["data"] = {"metres_per_pixel": metres_per_pixel}
+    if odometry_controls is not None:
+        changes["decoder"] = {"odometry_controls": odometry_controls}
+    if changes:
+        model = PFPModel(model.config.replace(**changes), model.parts, model.latent_source).eval()
     extra = {k: v for k, v in payload["extra"].items() if k == "perception_frozen"}
     path = save_checkpoint(target, model=model, step=payload["step"], rng=False,
                            extra={**extra, "exported_from": str(source)})

@@ -197,3 +197,17 @@ def test_export_records_the_camera_scale_of_a_run_from_before_training_recorded_
     assert weights_digest(load_model(target)) == weights_digest(load_model(source))
     with pytest.raises(CheckpointError, match=r"recorded a camera of 0.75 m/px; it cannot be exported as 1.0 m/px"):
         export_weights(target, tmp_path / "other.pt", metres_per_pixel=1.0)
+
+
+def test_a_model_trained_on_the_next_controls_is_exported_to_read_the_last_ones(tmp_path):
+    from pfp_rl.training.checkpoint import export_weights
+    from pfp_rl.training.distributed import weights_digest
+
+    cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    source = save_checkpoint(tmp_path / "run.pt", model=build_model(cfg), step=1)
+    target = load_model(export_weights(source, tmp_path / "shipped.pt", odometry_controls="last"))
+    assert target.config.decoder.odometry_controls == "last"
+    assert target.present_path.odometry_frame == cfg.data.present_index - 1
+    assert weights_digest(target) == weights_digest(load_model(source))
+    with pytest.raises(ValueError, match="Unknown decoder.odometry_controls 'now'"):
+        export_weights(source, tmp_path / "bad.pt", odometry_controls="now")
