@@ -1,6 +1,7 @@
 """Expert datasets opened for a model config: :func:`open_datasets` loads the folders written by
 :func:`pfp_rl.data.dataset.collect_expert_data` (one scenario per folder) and checks resolution, label
-classes, commands and episode length against the config; training draws from them with
+classes, frame rate, camera scale, commands and episode length against the config (training records the
+scale first, :func:`with_camera_scale`); training draws from them with
 :class:`~pfp_rl.data.sampling.SequenceSampler`, and :func:`fixed_batches` draws a reproducible held-out
 set for evaluation.
 

@@ -1,9 +1,9 @@
 """Fit the odometry's map to the training data before the first step (``decoder.odometry``, issue 11).
 
 :meth:`~pfp_rl.models.odometry_flow.OdometryFlow.calibrate_` is a closed-form least-squares fit; this
-module feeds it the present frames of a few training batches: their speed, steering and flow labels,
-with the pixels of moving classes (vehicles, the ego, obstacles) left out, since only the static scene
-moves rigidly with the ego.
+module feeds it the present frames' flow labels of a few training batches, with the speed and steering
+of the frame the model reads (``decoder.odometry_controls``), and the pixels of moving classes (vehicles,
+the ego, obstacles) left out, since only the static scene moves rigidly with the ego.
 """
 from __future__ import annotations
 
