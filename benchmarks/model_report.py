@@ -121,8 +121,8 @@ def main() -> int:
         report = evaluate(model, batches, num_samples=4)
         diversity = {k: sum(sample_diversity(model, b)[k] * b.shape[0] for b in batches) / report["sequences"]
                      for k in ("sample_diversity", "present_entropy")}
-        lines += scenario_section(f"{scenario} at {manifest['metres_per_pixel']} m/px (`{folder}`)", report, per_class_iou(model, batches, horizons),
-                                  diversity, horizons)
+        lines += scenario_section(f"{scenario} at {manifest['metres_per_pixel']} m/px (`{folder}`)", report,
+                                  per_class_iou(model, batches, horizons), diversity, horizons)
         summary[scenario] = {"report": report, "diversity": diversity}
     records = entropy_records(model, windows)
     straight = [r["entropy"] for r in records if r["scenario"] == "highway" and r["straight"]]

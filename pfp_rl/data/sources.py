@@ -98,6 +98,18 @@ def _as_list(paths: Paths) -> list[Path]:
     return [Path(p) for p in paths]
 
 
+def _scales(paths: Paths) -> dict[str, float | None]:
+    """Each dataset's metres per pixel, from its manifest."""
+    from pfp_rl.data.dataset import read_manifest
+
+    return {str(path): read_manifest(path).get("metres_per_pixel") for path in _as_list(paths)}
+
+
+def _shared(scales: dict[str, float | None]) -> float | None:
+    distinct = set(scales.values())
+    return distinct.pop() if len(distinct) == 1 else None
+
+
 def camera_scale(paths: Paths) -> float | None:
     """The metres per pixel all the datasets at ``paths`` share, or None when they differ.
 
@@ -107,10 +119,7 @@ def camera_scale(paths: Paths) -> float | None:
         ...
         ValueError: No dataset given; pass at least one folder written by `pfp-rl collect`.
     """
-    from pfp_rl.data.dataset import read_manifest
-
-    scales = {read_manifest(path).get("metres_per_pixel") for path in _as_list(paths)}
-    return scales.pop() if len(scales) == 1 else None
+    return _shared(_scales(paths))
 
 
 def with_camera_scale(config: PFPConfig, paths: Paths) -> PFPConfig:
@@ -119,13 +128,11 @@ def with_camera_scale(config: PFPConfig, paths: Paths) -> PFPConfig:
     Data of several scales leave it unrecorded (None), which a model with the odometry map cannot learn
     from: its map turns speed into pixels of one camera, so that is a ValueError.
     """
-    from pfp_rl.data.dataset import read_manifest
-
     if config.data.metres_per_pixel is not None:
         return config
-    scale = camera_scale(paths)
+    scales = _scales(paths)
+    scale = _shared(scales)
     if scale is None and config.decoder.odometry:
-        scales = {str(p): read_manifest(p).get("metres_per_pixel") for p in _as_list(paths)}
         raise ValueError(
             f"The training data mix camera scales ({scales}, metres per pixel), but decoder.odometry turns "
             f"speed into pixels of one camera. Collect every scenario at one scale (`pfp-rl collect "

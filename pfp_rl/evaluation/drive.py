@@ -93,7 +93,8 @@ def make_policy(name: PolicyName, model: PFPModel | None, env, *, planner: str =
 def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PFPModel | None = None,
           scenario: str = "highway", episodes: int = 1, seed: int = 0, max_steps: int | None = None,
           command: str | None = None, planner: str = "cem", image_size: tuple[int, int] = (64, 64),
-          metres_per_pixel: float | None = None, video_dir: str | Path | None = None, video_episodes: int = 1, **planner_kwargs) -> list[EpisodeResult]:
+          metres_per_pixel: float | None = None, video_dir: str | Path | None = None, video_episodes: int = 1,
+          **planner_kwargs) -> list[EpisodeResult]:
     """Run ``episodes`` closed-loop episodes of ``policy`` and return their metrics.
 
     Args:

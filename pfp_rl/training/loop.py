@@ -258,35 +258,40 @@ def _open_data(config: PFPConfig, info: DistInfo, data, eval_data, sample, eval_
     return sample, eval_batches
 
 
-def _with_recorded_scale(config: PFPConfig, data, ckpt_path: Path, *, resume: bool) -> PFPConfig:
+def _resumed_payload(ckpt_path: Path, info: DistInfo, *, resume: bool) -> dict | None:
+    """The checkpoint a resumed run continues from; None for a fresh run, which must not overwrite one."""
+    if resume:
+        return load_checkpoint(ckpt_path, map_location=info.device)
+    if ckpt_path.exists():
+        raise CheckpointError(f"{str(ckpt_path.parents[1])!r} already holds a run ({ckpt_path}); pass --resume to "
+                              f"continue it or choose another --out folder.")
+    return None
+
+
+def _with_recorded_scale(config: PFPConfig, data, payload: dict | None, *, source: str) -> PFPConfig:
     """``config`` with its training data's camera scale recorded (``data.metres_per_pixel``,
     :func:`~pfp_rl.data.sources.with_camera_scale`); a resumed run keeps the one its checkpoint recorded."""
     from pfp_rl.data.sources import with_camera_scale
 
-    if resume and ckpt_path.exists() and config.data.metres_per_pixel is None:
-        stored = checkpoint_config(load_checkpoint(ckpt_path, map_location="cpu"), source=str(ckpt_path))
+    if payload is not None and config.data.metres_per_pixel is None:
+        stored = checkpoint_config(payload, source=source)
         return config.replace(data={"metres_per_pixel": stored.data.metres_per_pixel})
     return with_camera_scale(config, data)
 
 
-def _model_to_train(config: PFPConfig, info: DistInfo, ckpt_path: Path, *, resume: bool
-                    ) -> tuple[PFPModel, dict | None]:
-    """The model, with the checkpoint's weights when resuming (and that checkpoint's payload, else None)."""
+def _model_to_train(config: PFPConfig, info: DistInfo, payload: dict | None, *, source: str) -> PFPModel:
+    """The model, with the checkpoint's weights when resuming from ``payload``."""
     if info.distributed:
         torch.set_num_threads(max(1, torch.get_num_threads() // info.world_size))
     torch.manual_seed(config.train.seed)  # identical initial weights on every rank
     model = build_model(config, latent_source="present").to(info.device)
-    if not resume:
-        if ckpt_path.exists():
-            raise CheckpointError(f"{str(ckpt_path.parents[1])!r} already holds a run ({ckpt_path}); pass --resume to "
-                                  f"continue it or choose another --out folder.")
-        return model, None
-    payload = load_checkpoint(ckpt_path, map_location=info.device)
-    check_same_config(checkpoint_config(payload, source=str(ckpt_path)), config, source=str(ckpt_path))
-    load_state(model, payload["model"], source=str(ckpt_path))
+    if payload is None:
+        return model
+    check_same_config(checkpoint_config(payload, source=source), config, source=source)
+    load_state(model, payload["model"], source=source)
     if payload["extra"].get("perception_frozen"):
         model.freeze_perception()
-    return model, payload
+    return model
 
 
 def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, payload: dict | None, *, sample,
@@ -378,10 +383,11 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
            eval_sequences: int, compile: bool, perception_from) -> TrainResult:
     ckpt_path = out / "checkpoints" / "latest.pt"
+    payload = _resumed_payload(ckpt_path, info, resume=resume)
     if sample is None and data is not None:
-        config = _with_recorded_scale(config, data, ckpt_path, resume=resume)
+        config = _with_recorded_scale(config, data, payload, source=str(ckpt_path))
     tc, device, main = config.train, info.device, info.is_main
-    model, payload = _model_to_train(config, info, ckpt_path, resume=resume)
+    model = _model_to_train(config, info, payload, source=str(ckpt_path))
     sample, eval_batches = _open_data(config, info, data, eval_data, sample, eval_batches, eval_sequences)
     if main:
         out.mkdir(parents=True, exist_ok=True)
