@@ -1,13 +1,15 @@
 """How well can the future flow be known at the present? Flow EPE per horizon of predictors that need no learning.
 
-The flow label of a frame is its displacement to the *next* frame, so *Repeat frame*'s flow (the present
-frame's label) is computed from frame t+1: no predictor that sees frames up to t has it. This script puts
-beside it what a causal predictor can have (docs/LEARNING.md, "The ego's odometry"):
+A sampled frame's flow label is the displacement that leads to it from the frame before
+(:func:`pfp_rl.data.sampling.flows_into_frames`), so *Repeat frame*'s flow (the present frame's label, t-1 -> t)
+is known at the present. This script puts beside it what else a predictor can have (docs/LEARNING.md,
+"The ego's odometry"):
 
-- the last observed flow (frame t-1's label, t-1 -> t) kept in place, and its linear extrapolation
-  ``2 L(t-1) - L(t-2)`` (constant acceleration);
-- the rigid flow of the ego's present speed and steering (:class:`pfp_rl.models.odometry_flow.OdometryFlow`,
-  fitted on ``--fit-data`` as training fits it, :func:`pfp_rl.training.calibrate.calibrate_odometry`);
+- its linear extrapolation ``2 F(t) - F(t-1)`` (constant acceleration);
+- the rigid flow of the ego's last applied speed and steering (frame t-1's, applied t-1 -> t), through the
+  map :class:`pfp_rl.models.odometry_flow.OdometryFlow` fitted on ``--fit-data`` as training fits it
+  (:func:`pfp_rl.training.calibrate.calibrate_odometry`);
+- the same map on the next controls (frame t's, the ego's decision at t): an oracle, not known at t;
 - optionally models' predicted flow (one present-distribution sample).
 
     python benchmarks/flow_bounds.py --data data/val_intersection data/val_roundabout \
@@ -52,18 +54,20 @@ def flow_bounds(data: list[str], fit_data: list[str], *, checkpoints: list[str],
     sample = SequenceSampler(open_datasets(fit_data, config), sequence_length=config.data.sequence_length,
                              batch_size=8, present_index=t)
     odometry = OdometryFlow(output_size=tuple(config.data.image_size))
-    fit_error = calibrate_odometry(odometry, sample, present_index=t, batches=fit_batches)
+    fit_error = calibrate_odometry(odometry, sample, controls_index=t - 1, batches=fit_batches)
     models = {Path(c).name: load_model(c).with_latent_source("present") for c in checkpoints}
     rows: dict[str, list[torch.Tensor]] = {name: [] for name in (
-        "Repeat frame (label of t: uses frame t+1)", "last observed flow (label of t-1), in place",
-        "constant acceleration, 2 L(t-1) - L(t-2)", "odometry: rigid flow of the present speed and steering",
+        "Repeat frame (the present frame's flow, t-1 -> t)", "constant acceleration, 2 F(t) - F(t-1)",
+        "odometry of the last controls (frame t-1's)", "odometry of the next controls (frame t's: an oracle)",
         *(f"model {name} (sample)" for name in models))}
     names = list(rows)
+    speed, steering = keys.SPEED, keys.STEERING
     for batch in fixed_batches(data, config, sequences=sequences, batch_size=8):
         flow, valid = batch.get(keys.FLOW).float(), batch.get(keys.FLOW_VALID).bool()
         target, target_valid = flow[:, t + 1 : t + 1 + n_f], valid[:, t + 1 : t + 1 + n_f]
-        predictions = [flow[:, t], flow[:, t - 1], 2 * flow[:, t - 1] - flow[:, t - 2],
-                       odometry(batch.get(keys.SPEED)[:, t], batch.get(keys.STEERING)[:, t])]
+        predictions = [flow[:, t], 2 * flow[:, t] - flow[:, t - 1],
+                       odometry(batch.get(speed)[:, t - 1], batch.get(steering)[:, t - 1]),
+                       odometry(batch.get(speed)[:, t], batch.get(steering)[:, t])]
         predictions += [model(batch.clone(False)).get(keys.PRED_FLOW) for model in models.values()]
         for name, pred in zip(names, predictions):
             rows[name].append(_epe(pred, target, target_valid))

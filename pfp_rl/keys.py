@@ -9,13 +9,18 @@ key                             dtype        shape per step
 ``PIXELS``                      uint8        [3, H, W]   the model's input image
 ``SEGMENTATION``                int64        [H, W]      class index, ``pfp_rl.envs.bev.CLASSES``
 ``DEPTH`` / ``DEPTH_VALID``     float / bool [1, H, W]   free-space range in metres
-``FLOW`` / ``FLOW_VALID``       float / bool [2, H, W] / [1, H, W]  displacement to next frame, px
+``FLOW`` / ``FLOW_VALID``       float / bool [2, H, W] / [1, H, W]  displacement, px (see below)
 ``SPEED``, ``STEERING``         float        [1]         m/s, rad (front-wheel angle)
 ``ACCELERATION``                float        [1]         m/s^2
 ``ACTION``                      float        [2]         (acceleration, steering) normalised to [-1, 1]
 ``COMMAND``                     int64        []          high-level command index
 ``EPISODE``                     int64        []          episode id, the replay slice key
 ==============================  ===========  ==========================================
+
+``FLOW``: a stored row holds the displacement of its frame's pixels to the next frame (the env step that
+leaves it); a sampled window gives each frame the displacement that leads to it from the frame before
+(:func:`pfp_rl.data.sampling.flows_into_frames`), which a perception at that frame can see. Every
+sampled batch, and so every loss, metric and baseline, uses the latter.
 
 Model outputs, with batch dims ``[*]`` (time lives in the feature dims):
 ``FEATURES`` [*, S, C, h, w], ``DYNAMICS`` [*, S, Cd, h, w], ``PRESENT_LOC``/``PRESENT_SCALE``

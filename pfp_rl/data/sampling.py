@@ -201,7 +201,8 @@ class SequenceSampler:
                 continue
             sampler.generator.manual_seed(int(torch.randint(0, 2**62, (), generator=g)))
             index, _ = sampler.sample(storage, n * s)
-            parts.append(storage.get(index).reshape(n, s).set("index", index.reshape(n, s)))
+            window = storage.get(index).reshape(n, s).set("index", index.reshape(n, s))
+            parts.append(flows_into_frames(window, storage.get((index.view(n, s)[:, 0] - 1).clamp_min(0))))
         batch = torch.cat(parts) if len(parts) > 1 else parts[0]
         batch.batch_size = torch.Size([self.batch_size])
         return batch.clone()
@@ -211,6 +212,29 @@ class SequenceSampler:
     def __iter__(self):
         while True:
             yield self.sample()
+
+
+def flows_into_frames(window: TensorDictBase, before: TensorDictBase) -> TensorDictBase:
+    """Give each frame of ``window`` the flow that leads *to* it, in place, and return it.
+
+    A stored row holds the flow of the env step that leaves its frame (row s: s -> s+1, as
+    :func:`pfp_rl.envs.highway.frames_from_transitions` writes it). A sampled frame s gets the flow
+    into it instead (s-1 -> s, on frame s-1's pixels), as a perception at s sees it from frames s-1
+    and s: the present frame's flow is then known at the present, so *Repeat frame*'s flow does not
+    see the next frame, and a future frame's flow is the step that reaches it. The first frame takes
+    the flow of the row before the window (``before``), invalid where that row is another episode's.
+
+    Shapes:
+        window [n, S] (rows of one storage, with ``"index"``), before [n] (the rows ``index[:, 0] - 1``,
+        clamped at 0) -> window [n, S]
+    """
+    same = (window.get("index")[:, 0] > 0) & (before.get(keys.EPISODE).reshape(-1)
+                                               == window.get(keys.EPISODE)[:, 0].reshape(-1))
+    for key in (keys.FLOW, keys.FLOW_VALID):
+        stored, first = window.get(key), before.get(key)
+        first = torch.where(same.view(-1, *([1] * (first.dim() - 1))), first, torch.zeros_like(first))
+        window.set(key, torch.cat([first[:, None], stored[:, :-1]], 1))
+    return window
 
 
 def _storages(sources) -> tuple[list, list[str]]:
@@ -233,4 +257,4 @@ def _storages(sources) -> tuple[list, list[str]]:
     return storages, names
 
 
-__all__ = ["SequenceSampler", "SequenceWindowSampler", "balancing_weights"]
+__all__ = ["SequenceSampler", "SequenceWindowSampler", "balancing_weights", "flows_into_frames"]

@@ -185,7 +185,8 @@ def frames_from_transitions(batch: TensorDictBase) -> TensorDict:
     """A rollout / Collector batch [..., T] of this env -> the stored frame layout [..., T].
 
     Row t keeps frame t's observation and labels, gains ``("labels", "flow")``,
-    ``("labels", "flow_valid")``, the applied ``"action"``, ``"speed"``, ``"steering"`` and
+    ``("labels", "flow_valid")`` (t -> t+1; sampled windows move it to frame t+1,
+    :func:`pfp_rl.data.sampling.flows_into_frames`), the applied ``"action"``, ``"speed"``, ``"steering"`` and
     ``"acceleration"`` from ``("next", "transition", ...)``, and keeps ``("next", "done" |
     "terminated" | "truncated" | "reward")``. Next observations are dropped (frame t+1 is row t+1).
     """

@@ -2,16 +2,18 @@
 
 - :func:`repeat_frame`, the paper's baseline: the present frame's labels for every future frame.
 - :func:`constant_motion`: the present frame pushed along the flow observed between the last two
-  past frames (the flow label of frame t-1, t-1 -> t), the same motion assumed at every future step.
+  past frames (the present frame's flow, t-1 -> t), the same motion assumed at every future step.
   An ego-centred scene scrolls, so this is far stronger than Repeat frame at short horizons.
 - :func:`warp_true_flow`: the same warp along the *true future* flows (the flow labels of frames
-  t .. t+N_f-1). It uses future labels: an oracle, the upper bound of any model that predicts flow
+  t+1 .. t+N_f). It uses future labels: an oracle, the upper bound of any model that predicts flow
   and warps the present with it, not a baseline a model could be compared with fairly.
 
 The warp (:func:`warp_present`) tracks every present pixel: ``p_0`` is its own position, and step k
 moves it by the step's displacement field sampled at the pixel nearest to where it is,
 ``p_k = p_{k-1} + D_k(round(p_{k-1}))`` (positions stay real-valued; sampling is nearest-neighbour).
-Its label, depth and flow are splatted to ``round(p_k)``. Where several pixels land on one, a moving
+Its label, depth and flow are splatted to ``round(p_k)``.
+A frame's flow label, as sampled (:func:`pfp_rl.data.sampling.flows_into_frames`), is the displacement
+that leads to it from the frame before, so step k's field is the flow label of frame t+k. Where several pixels land on one, a moving
 class (vehicle, ego, obstacle) wins over a static one, and among equals the later pixel in row-major
 order wins, so the result is deterministic. Pixels where no present pixel lands keep the present
 frame's values (the background a moving car uncovers is unknown; the present frame is the best
@@ -164,7 +166,7 @@ def _warp(batch: TensorDictBase, t: int, flow_frames: slice | list[int]) -> dict
 def constant_motion(batch: TensorDictBase, *, present_index: int, future_frames: int) -> dict[str, torch.Tensor]:
     """The constant-motion baseline: the present frame warped along the last observed flow, repeated.
 
-    The flow label of frame t-1 (its displacement to the present frame t) is the motion of the last
+    The present frame's flow label (the displacement from frame t-1 to t) is the motion of the last
     two past frames; every future step applies it again (see the module docstring for the warp).
 
     Shapes:
@@ -173,19 +175,19 @@ def constant_motion(batch: TensorDictBase, *, present_index: int, future_frames:
     if present_index < 1:
         raise ValueError(f"constant_motion needs a past frame before the present one (its flow t-1 -> t), got "
                          f"present_index={present_index}; use a config with at least 2 past frames.")
-    return _warp(batch.cpu(), present_index, [present_index - 1] * future_frames)
+    return _warp(batch.cpu(), present_index, [present_index] * future_frames)
 
 
 def warp_true_flow(batch: TensorDictBase, *, present_index: int, future_frames: int) -> dict[str, torch.Tensor]:
-    """Oracle, uses future labels: the present frame warped along the true flows of frames t .. t+N_f-1.
+    """Oracle, uses future labels: the present frame warped along the true flows of frames t+1 .. t+N_f.
 
-    Step k applies the flow label of frame t+k-1 (its displacement to frame t+k): the best any warp of
+    Step k applies the flow label of frame t+k (the displacement from frame t+k-1 to t+k): the best any warp of
     the present frame can do, an upper bound for models that predict flow, not a fair baseline.
 
     Shapes:
         batch entries [B, S, ...] -> segmentation [B, N_f, H, W], depth [B, N_f, 1, H, W], flow [B, N_f, 2, H, W]
     """
-    return _warp(batch.cpu(), present_index, slice(present_index, present_index + future_frames))
+    return _warp(batch.cpu(), present_index, slice(present_index + 1, present_index + 1 + future_frames))
 
 
 BASELINES: dict[str, Callable[..., dict[str, torch.Tensor]]] = {

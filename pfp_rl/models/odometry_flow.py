@@ -3,9 +3,9 @@
 In an ego-centred, heading-aligned bird's-eye view the static scene moves by the inverse of the ego's
 motion. A car knows that motion from its speedometer and steering angle, as FIERY and MILE give their
 models the ego's motion; the paper's model sees only images. Measured on 64 tuning windows
-(``benchmarks/flow_bounds.py``, docs/LEARNING.md): the rigid flow of the present speed and steering alone
-has an end-point error of 0.37 px at +0.2 s, level with *Repeat frame*'s 0.37 px (whose flow label is
-computed from the next frame), where the previous model, which reads only images, was at 1.01 px.
+(``benchmarks/flow_bounds.py``, docs/LEARNING.md): the rigid flow of the speed and steering applied over a
+frame explains that frame's flow labels on static pixels to 0.23-0.26 px, where the previous model, which
+reads only images, was at 1.01 px at +0.2 s.
 
 Under the kinematic bicycle model highway-env drives, the motion over one frame is linear in
 ``speed`` and ``speed * tan(steering)`` (translation along the heading; heading change and lateral
@@ -39,7 +39,7 @@ def odometry_features(speed: torch.Tensor, steering: torch.Tensor) -> torch.Tens
 
 
 class OdometryFlow(nn.Module):
-    """From the present speed and steering to the flow of the static scene over the next frame.
+    """From the speed and steering applied over a frame to the flow of the static scene over that frame.
 
     Args:
         output_size: (H, W) of the flow field.
@@ -75,8 +75,8 @@ class OdometryFlow(nn.Module):
         motions on the static pixels, in pixels.
 
         Args:
-            speed, steering: of the frames whose flow (displacement to the next frame) is given.
-            flow: the flow labels.
+            speed, steering: applied over the frames whose motion is given.
+            flow: the flow labels of that motion (on the pixels of the frame it starts from).
             static: where the scene is static and the flow valid (no vehicle, ego or obstacle).
 
         Shapes:

@@ -29,9 +29,9 @@ behind the car in every frame; ``pin_segmentation`` keeps the pinned class's log
 frame's instead, unwarped and uncorrected, at every horizon (switched on in the previous shipped model
 without retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md).
 
-The flow used to reach frame t+i is the flow predicted *for* frame t+i (its displacement to t+i+1):
-the present frame's own flow is not among the predictions, and under smooth motion consecutive flows
-are nearly equal. Backward warping samples each target pixel at ``p - flow(p)``, which is exact for
+The flow predicted for frame t+i is its flow label's: the displacement that leads to it from frame
+t+i-1 (:func:`pfp_rl.data.sampling.flows_into_frames`), so the flows of frames t+1 .. t+i are the steps
+that reach frame t+i. Backward warping samples each target pixel at ``p - flow(p)``, which is exact for
 uniform motion and differentiable in the flow. The steps' flows compose into one displacement per
 horizon, so the present is resampled once per future frame, not once per step (measured with the
 true flows on 64 held-out windows: mIoU at +2 s 0.420 stepwise, 0.452 composed).
@@ -111,12 +111,13 @@ class PresentAnchoredDecoders(nn.Module):
         present_flow: a flow estimator on frames (t-1, t) (:class:`~pfp_rl.models.flow_estimator.
             FlowEstimator`, pre-trained with the perception): the flow it observes is added to every
             future frame's flow, or None.
-        odometry: the ego's motion over the next frame from its speed and steering
+        odometry: the ego's motion over one frame from its speed and steering
             (:class:`~pfp_rl.models.odometry_flow.OdometryFlow`), added to every future frame's flow, or None;
             the calls then take ``speed`` and ``steering`` [*, S, 1] beside the pixels (frame i's: those
             applied from frame i to i+1, as datasets store them).
         odometry_frame: whose speed and steering the odometry reads (default t: the ego's next control, its
-            own decision at t; t - 1: the last applied one, known at t; ``decoder.odometry_controls``).
+            own decision at t, the motion into frame t+1; t - 1: the last applied one, known at t, the motion
+            into the present frame, extrapolated; ``decoder.odometry_controls``).
         detach_warp: the warp moves the present along the flow without passing the segmentation and depth
             losses' gradient into it: the flow then learns from the flow labels alone.
         pin_segmentation: the pinned class's logit is the present frame's at every horizon (not warped, not
@@ -183,7 +184,7 @@ class PresentAnchoredDecoders(nn.Module):
 
         Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
         ([*, 1, H, W]: 1 - p(pinned class), or ones) and ``observed_flow`` ([*, 2, H, W]: the flow the
-        estimator saw from t-1 to t plus the odometry's flow of the present frame, or zeros), from pixels
+        estimator saw from t-1 to t plus the odometry's flow of the frame it reads, or zeros), from pixels
         [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame
         ``odometry_frame``'s are read).
         """

@@ -335,9 +335,8 @@ def _calibrate(model: PFPModel, info: DistInfo, sample, loggers: _Loggers, *, se
     """Fit the odometry's map on rank 0's batches (:func:`~pfp_rl.training.calibrate.calibrate_odometry`), then
     broadcast it: a fresh run's only step before training with ``decoder.odometry``."""
     _reseed(step_seed(seed, 0, 0, phase=2))
-    t = model.io.data.present_index
-    error = calibrate_odometry(model.parts["odometry"], sample, present_index=t,
-                               controls_index=t - model.config.decoder.odometry_lag)
+    error = calibrate_odometry(model.parts["odometry"], sample,
+                               controls_index=model.io.data.present_index - model.config.decoder.odometry_lag)
     if info.distributed:
         import torch.distributed as dist
 

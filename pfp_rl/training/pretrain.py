@@ -77,7 +77,7 @@ def single_frame_iou(model: PFPModel, heads: SingleFrameHeads, batches: list[Ten
 @torch.no_grad()
 def observed_flow_epe(model: PFPModel, batches: list[TensorDictBase], *, device: torch.device | str = "cpu") -> float:
     """Mean end-point error (px) of the flow estimator on every consecutive frame pair of ``batches``,
-    against the flow labels of the first frame of each pair (NaN-free images only)."""
+    against the flow label of the second frame of each pair (the displacement between them)."""
     estimator = model.parts["present_flow"]
     was_training = estimator.training
     estimator.eval()
@@ -85,15 +85,15 @@ def observed_flow_epe(model: PFPModel, batches: list[TensorDictBase], *, device:
     for batch in batches:
         pixels = batch.get(keys.PIXELS).to(device)
         flow = estimator(pixels[:, :-1].flatten(0, 1), pixels[:, 1:].flatten(0, 1))
-        errors.append(epe_per_image(flow.cpu(), batch.get(keys.FLOW)[:, :-1].flatten(0, 1),
-                                    batch.get(keys.FLOW_VALID)[:, :-1].flatten(0, 1)))
+        errors.append(epe_per_image(flow.cpu(), batch.get(keys.FLOW)[:, 1:].flatten(0, 1),
+                                    batch.get(keys.FLOW_VALID)[:, 1:].flatten(0, 1)))
     estimator.train(was_training)
     return float(torch.cat(errors).nanmean())
 
 
 def _observed_flow_loss(model: PFPModel, batch: TensorDictBase, device, *, pairs: int = 2) -> torch.Tensor:
     """Huber loss of the flow estimator on ``pairs`` random frame pairs (f-1, f) of each sequence, against
-    the flow label of frame f-1 (its displacement to f): what the frames show, no future needed. The
+    the flow label of frame f (the displacement from f-1 to f): what the frames show, no future needed. The
     estimator is small, so more pairs per step cost little and steady its training."""
     config, pixels = model.config, batch.get(keys.PIXELS)
     b, s = pixels.shape[:2]
@@ -104,7 +104,7 @@ def _observed_flow_loss(model: PFPModel, batch: TensorDictBase, device, *, pairs
         return batch.get(key)[rows, frames].flatten(0, 1).to(device)
 
     flow = model.parts["present_flow"](at(keys.PIXELS, f - 1), at(keys.PIXELS, f))
-    return huber_flow_loss(flow, at(keys.FLOW, f - 1), at(keys.FLOW_VALID, f - 1),
+    return huber_flow_loss(flow, at(keys.FLOW, f), at(keys.FLOW_VALID, f),
                            delta=config.loss.flow_huber_delta).mean()
 
 

@@ -70,6 +70,25 @@ def test_sequences_never_span_episodes(highway_dataset):
     assert torch.equal(done[:, -1], stored), "done flags are the stored ones, never rewritten"
 
 
+def test_each_sampled_frame_gets_the_flow_that_leads_to_it(highway_dataset):
+    # stored row s holds the step s -> s+1; the sampled frame s holds the step s-1 -> s (the stored row before),
+    # invalid where row s starts its episode, and the storage on disk is left as it was
+    buffer, _ = load_expert_data(highway_dataset)
+    n = len(buffer)
+    stored = buffer.storage.get(torch.arange(n))
+    flow, valid, episode = stored[keys.FLOW].clone(), stored[keys.FLOW_VALID].clone(), stored[keys.EPISODE].reshape(-1)
+    batch = SequenceSampler(buffer, sequence_length=5, batch_size=200, balanced=False, seed=0).sample()
+    firsts = 0
+    for row, f, v in zip(batch["index"].reshape(-1), batch[keys.FLOW].flatten(0, 1), batch[keys.FLOW_VALID].flatten(0, 1)):
+        if row > 0 and episode[row - 1] == episode[row]:
+            assert torch.equal(f, flow[row - 1]) and torch.equal(v, valid[row - 1])
+        else:
+            firsts += 1
+            assert not v.any() and not f.any()
+    assert firsts > 0, "some window starts its episode"
+    assert valid.any() and torch.equal(buffer.storage.get(torch.arange(n))[keys.FLOW], flow)
+
+
 def test_sampling_is_seeded(highway_dataset):
     a = SequenceSampler(highway_dataset, sequence_length=5, batch_size=8, seed=1).sample()["index"]
     b = SequenceSampler(highway_dataset, sequence_length=5, batch_size=8, seed=1).sample()["index"]

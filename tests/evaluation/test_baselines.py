@@ -55,9 +55,10 @@ def test_a_static_scene_equals_repeat_frame():
 
 
 def test_the_motion_is_the_last_observed_flow_not_a_future_one():
+    # a sampled frame's flow is the displacement that leads to it (pfp_rl.data.sampling.flows_into_frames)
     flows = torch.zeros(T + 1 + N_F, 2)
-    flows[T - 1] = torch.tensor([1.0, 0.0])  # t-1 -> t: one column right
-    flows[T:] = torch.tensor([0.0, 3.0])  # the future moves down instead
+    flows[T] = torch.tensor([1.0, 0.0])  # t-1 -> t: one column right
+    flows[T + 1:] = torch.tensor([0.0, 3.0])  # the future moves down instead
     batch = _scene(flows)
     seg = constant_motion(batch, present_index=T, future_frames=N_F)["segmentation"][0, -1]
     assert seg[4, 9 + N_F] == VEHICLE and seg[4, 11 + N_F] == VEHICLE

@@ -6,6 +6,7 @@ import math
 import pytest
 import torch
 
+from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 from pfp_rl.data.sources import fixed_batches, open_datasets
@@ -49,25 +50,41 @@ def test_the_odometry_calibration_on_real_frames_finds_the_frame_rate_over_the_p
     sample = SequenceSampler(datasets, sequence_length=cfg.data.sequence_length, batch_size=8,
                              present_index=cfg.data.present_index, balanced=False)
     model = build_model(cfg)
-    error = calibrate_odometry(model.parts["odometry"], sample, present_index=cfg.data.present_index, batches=4)
+    error = calibrate_odometry(model.parts["odometry"], sample, controls_index=cfg.data.present_index, batches=4)
     forward = model.parts["odometry"].motion.weight[2, 0].item()
     expected = 1 / manifest["frame_rate"] / manifest["metres_per_pixel"]
     assert forward == pytest.approx(expected, rel=0.1), (forward, expected)
     assert error < 0.5
 
 
-def test_the_flow_of_frame_t_is_fitted_from_the_controls_the_model_reads(tiny_intersection):
-    # a dataset's frame t holds the speed and steering applied from t to t+1, the motion its flow label
-    # measures: they fit it better than frame t-1's (the last ones known at t, decoder.odometry_controls="last")
+def test_the_calibration_pairs_each_frames_controls_with_the_flow_they_produce(tiny_intersection):
+    # frame c holds the speed and steering applied from c to c+1, and a sampled frame's flow is the one that
+    # leads to it: frame c's controls produce frame c+1's flow. Whichever frame the model reads (t: "next",
+    # t-1: "last"), the fit is that physical map; paired with the flow into their own frame (the motion
+    # before they were applied) the same controls fit worse.
+    from pfp_rl.data.dataset import load_expert_data
     from pfp_rl.training.calibrate import calibrate_odometry
 
     cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    manifest = load_expert_data(tiny_intersection)[1]
     t = cfg.data.present_index
-    errors = {}
-    for name, frame in (("next", t), ("last", t - 1)):
+
+    def fit(frame, *, lagged=False):
         torch.manual_seed(0)
         sample = SequenceSampler(open_datasets([tiny_intersection], cfg), sequence_length=cfg.data.sequence_length,
                                  batch_size=8, present_index=t, balanced=False)
-        errors[name] = calibrate_odometry(build_model(cfg).parts["odometry"], sample, present_index=t,
-                                          controls_index=frame, batches=4)
-    assert errors["next"] < errors["last"], errors
+
+        def one_frame_late():  # frame s's flow label replaced by frame s-1's
+            batch = sample()
+            for key in (keys.FLOW, keys.FLOW_VALID):
+                batch.set(key, batch.get(key).roll(1, dims=1))
+            return batch
+
+        odometry = build_model(cfg).parts["odometry"]
+        error = calibrate_odometry(odometry, one_frame_late if lagged else sample, controls_index=frame, batches=4)
+        return error, odometry.motion.weight[2, 0].item()
+
+    expected = 1 / manifest["frame_rate"] / manifest["metres_per_pixel"]
+    (next_error, next_forward), (last_error, last_forward) = fit(t), fit(t - 1)
+    assert next_forward == pytest.approx(expected, rel=0.1) and last_forward == pytest.approx(expected, rel=0.1)
+    assert max(next_error, last_error) < fit(t, lagged=True)[0]
