@@ -7,9 +7,14 @@ frame history is full):
 
 * ``imitation``: :class:`~pfp_rl.policies.ImitationPolicy` (perception, dynamics, control head);
 * ``planning_cem``: :class:`~pfp_rl.policies.PlanningPolicy` with its defaults (torchrl's CEMPlanner
-  over PFPWorldModelEnv: 8 candidates, top 2, 2 iterations, horizon 4, i.e. 64 imagined
+  over PFPWorldModelEnv: 6 candidates, top 2, 1 iteration, horizon 4, i.e. 24 imagined
   candidate-steps per decision, sized for real time on 1 CPU core), on an action-conditioned model of
   the same preset;
+* ``planning_odometry``: the same defaults on the preset's own model, not action-conditioned, whose odometry
+  the candidate actions drive (:meth:`PlanningPolicy.for_env`: ``kinematics``; only with ``decoder.odometry``,
+  the ``cpu`` preset);
+* ``planning_odometry_prior``: that planner correcting the ``imitation`` policy (``prior=``): the prior's
+  decision, the search over residuals and the test of the best residual against the prior;
 * ``planning_cem_large``: the same with a budget typical of torchrl's examples (:data:`LARGE_PLANNER`:
   64 candidates, top 8, 3 iterations, horizon 10 = 1920 candidate-steps), for scale;
 * ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
@@ -61,7 +66,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     budget = 1.0 / frame_rate
     obs = env.reset()
     obs.set(keys.IS_INIT, torch.zeros((), dtype=torch.bool))
-    obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, keys.IS_INIT)
+    obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, keys.STEERING, keys.IS_INIT)
 
     torch.manual_seed(0)
     imitation = ImitationPolicy.for_env(build_model(config), env)
@@ -69,8 +74,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     planning_model = build_model(planning_config)
     planning = PlanningPolicy(planning_model)
     planning_large = PlanningPolicy(planning_model, **LARGE_PLANNER)
+    policies = {"imitation": imitation, "planning_cem": planning, "planning_cem_large": planning_large}
+    odometry_model = build_model(config)
+    if odometry_model.io.odometry and odometry_model.present_path is not None:
+        policies["planning_odometry"] = PlanningPolicy.for_env(odometry_model, env)
+        prior = ImitationPolicy.for_env(build_model(config), env)
+        policies["planning_odometry_prior"] = PlanningPolicy.for_env(odometry_model, env, prior=prior)
     # Fill the frame histories (the first call of an episode repeats the first frame).
-    for policy in (imitation, planning, planning_large):
+    for policy in policies.values():
         first = obs.clone()
         first.set(keys.IS_INIT, torch.ones((), dtype=torch.bool))
         policy(first)
@@ -79,12 +90,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     def env_step() -> None:
         env.step(obs.clone(False).set(keys.ACTION, action))
 
-    fns = {
-        "imitation": lambda: imitation(obs.clone(False)),
-        "planning_cem": lambda: planning(obs.clone(False)),
-        "planning_cem_large": lambda: planning_large(obs.clone(False)),
-        "env_step": env_step,
-    }
+    fns = {name: (lambda policy=policy: policy(obs.clone(False))) for name, policy in policies.items()}
+    fns["env_step"] = env_step
     timings = interleaved(fns, repeats=repeats, min_time=0.0)
     env.close() if hasattr(env, "close") else None
     results: dict[str, Any] = {

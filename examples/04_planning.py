@@ -6,7 +6,8 @@ latent) and CEM searches action sequences over imagined futures, scored by the p
 highway-env. The model is the shipped action-conditioned one (pfp_rl/assets/cpu_planner.pt), the
 planner sizes are those of ``pfp-rl drive --policy plan``, and the ego camera's frames of every
 episode are written as a GIF. pfp_rl.policies.PlanningPolicy packages the same loop as a TensorDict
-module.
+module (``pfp-rl drive --policy plan --prior none --checkpoint pfp_rl/assets/cpu_planner.pt``; the CLI's
+default plans on the forecaster cpu.pt, correcting the imitation policy, README "Planning on the forecaster").
 
     python examples/04_planning.py --scenario intersection --episodes 2 --out planned_drive.gif
 """
@@ -43,9 +44,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=2)
     parser.add_argument("--steps", type=int, default=20, help="steps per episode at most")
     parser.add_argument("--horizon", type=int, default=4, help="imagined frames per candidate")
-    parser.add_argument("--candidates", type=int, default=8)
+    parser.add_argument("--candidates", type=int, default=6)
     parser.add_argument("--top-k", type=int, default=2)
-    parser.add_argument("--optim-steps", type=int, default=2)
+    parser.add_argument("--optim-steps", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="planned_drive.gif", help="GIF of the ego camera over every episode")
     args = parser.parse_args(argv)

@@ -4,6 +4,10 @@ Examples:
     pfp-rl drive --policy expert --scenario intersection --episodes 5
     pfp-rl drive --policy imitation --checkpoint runs/cpu/checkpoints/latest.pt --scenario highway --episodes 10
     pfp-rl drive --policy plan --planner mppi --checkpoint CKPT --scenario roundabout --episodes 3 --video videos/
+    pfp-rl drive --policy plan --prior none --checkpoint pfp_rl/assets/cpu_planner.pt   # absolute actions
+
+``--policy plan`` defaults to the shipped forecaster (``pfp_rl/assets/cpu.pt``), whose odometry the candidate
+actions drive, correcting the shipped imitation policy (``--prior``, default ``pfp_rl/assets/cpu_policy.pt``).
 """
 from __future__ import annotations
 
@@ -21,7 +25,7 @@ def add_parser(subparsers) -> None:
     p.add_argument("--policy", required=True, choices=POLICIES, help="who drives")
     p.add_argument("--checkpoint", default=None,
                    help="trained model for imitation and plan (default: the shipped imitation policy "
-                        "pfp_rl/assets/cpu_policy.pt; the action-conditioned planner model for plan)")
+                        "pfp_rl/assets/cpu_policy.pt; the shipped forecaster pfp_rl/assets/cpu.pt for plan)")
     p.add_argument("--scenario", default="highway", choices=tuple(SCENARIOS), help="highway-env scenario")
     p.add_argument("--episodes", type=positive_int, default=1, help="episodes (seed, seed + 1, ...)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode")
@@ -29,10 +33,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--command", dest="high_level_command", default=None, help="fixed high-level command (straight, left, right, u_turn)")
     p.add_argument("--planner", default="cem", choices=("cem", "mppi"), help="planner of --policy plan")
     p.add_argument("--horizon", type=positive_int, default=4, help="planning horizon in frames (default 4)")
-    p.add_argument("--candidates", type=positive_int, default=8, help="action sequences per planner iteration (default 8)")
+    p.add_argument("--candidates", type=positive_int, default=6, help="action sequences per planner iteration (default 6)")
     p.add_argument("--top-k", type=positive_int, default=2, help="elite sequences kept per iteration (default 2)")
-    p.add_argument("--optim-steps", type=positive_int, default=2,
-                   help="planner iterations per decision (default 2; the defaults fit 200 ms on one CPU core)")
+    p.add_argument("--optim-steps", type=positive_int, default=1,
+                   help="planner iterations per decision (default 1; the defaults fit 200 ms on one CPU core)")
+    p.add_argument("--prior", default=None, metavar="CKPT|none",
+                   help="plan: search residuals on this imitation policy's actions and keep its action unless a "
+                        "residual imagines a better future (PlanningPolicy's prior; default: the shipped imitation "
+                        "policy pfp_rl/assets/cpu_policy.pt); 'none' plans absolute actions")
     p.add_argument("--resolution", type=positive_int, default=64, help="view size without a checkpoint (expert)")
     p.add_argument("--metres-per-pixel", type=positive_float, default=None,
                    help="view scale (default per scenario, as `pfp-rl collect`)")
@@ -57,10 +65,13 @@ def run(args: argparse.Namespace) -> int:
         writable_folder(Path(args.output).parent, "--output's folder")
     planner_kwargs = {}
     if args.policy != "expert":
-        args.checkpoint = checkpoint_or_default(args.checkpoint, "planner" if args.policy == "plan" else "policy")
+        args.checkpoint = checkpoint_or_default(args.checkpoint, "model" if args.policy == "plan" else "policy")
     if args.policy == "plan":
+        prior = None if args.prior == "none" else checkpoint_or_default(args.prior, "policy")
         planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
-                              optim_steps=args.optim_steps)
+                              optim_steps=args.optim_steps, prior=prior)
+    elif args.prior:
+        raise ValueError(f"--prior is the imitation policy a planner corrects: it needs --policy plan, got --policy {args.policy}.")
     results = drive(
         args.policy, checkpoint=args.checkpoint, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
         max_steps=args.max_steps, command=args.high_level_command, planner=args.planner,

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from pfp_rl.envs.ego_kinematics import EgoKinematics
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.present_path import PresentAnchoredDecoders
 
@@ -32,9 +33,44 @@ class AnchoredImaginationStep(nn.Module):
     def forward(self, hidden, latent, present, keep, observed_flow, displacement, action=None):
         g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
         anchor = {"present": present, "keep": keep, "observed_flow": observed_flow}
-        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement)
+        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement, depth="depth" in self.outputs)
         decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
         return (hidden, displacement, *(decoded[o] for o in self.outputs))
+
+
+class ActionOdometryImaginationStep(nn.Module):
+    """One imagined step whose view moves as the action moves the ego: the present path's odometry reads the
+    speed and steering the action gives over the frame (:class:`~pfp_rl.envs.ego_kinematics.EgoKinematics`),
+    not the last observed ones, and the ego's speed rides along in the state.
+
+    A frame's flow label is the step that leads to it, and frame c's controls produce the flow into frame c+1
+    (what ``calibrate_odometry`` fits), so step i's action gives frame t+i's rigid flow. The learned flow
+    correction and the pinned ego are the model's, as in :class:`AnchoredImaginationStep`; the future predictor
+    reads the action too where it is action-conditioned.
+
+    Shapes:
+        hidden [*, D, C_d, h, w], latent [*, L], the anchor entries ([*, K + 1 | 1 | 2, H, W], ``observed_flow``
+        without the odometry's), displacement [*, 2, H, W], speed [*, 1] m/s, action [*, 2] -> hidden, the
+        displacement, the next frame's speed and the decoded ``outputs``, each [*, C, H, W]
+    """
+
+    def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, kinematics: EgoKinematics, *,
+                 outputs: Sequence[str] = PREDICTIONS) -> None:
+        super().__init__()
+        if decoders.odometry is None or not decoders.warp:
+            raise ValueError("Action-driven odometry needs a present path that warps along an odometry flow "
+                             "(decoder.present_path, decoder.warp and decoder.odometry all True).")
+        self.predictor, self.decoders, self.kinematics = predictor, decoders, kinematics
+        self.outputs = tuple(outputs)
+
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, speed, action):
+        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
+        frame_speed, steering, next_speed = self.kinematics(action, speed)
+        ego_motion = self.decoders.odometry(frame_speed.to(observed_flow.dtype), steering.to(observed_flow.dtype))
+        anchor = {"present": present, "keep": keep, "observed_flow": observed_flow + ego_motion}
+        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement, depth="depth" in self.outputs)
+        decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
+        return (hidden, displacement, next_speed, *(decoded[o] for o in self.outputs))
 
 
 class ImaginationStep(nn.Module):
@@ -56,4 +92,4 @@ class ImaginationStep(nn.Module):
         return (hidden, *self.decoders.decode(g, self.outputs))
 
 
-__all__ = ["PREDICTIONS", "AnchoredImaginationStep", "ImaginationStep"]
+__all__ = ["PREDICTIONS", "ActionOdometryImaginationStep", "AnchoredImaginationStep", "ImaginationStep"]

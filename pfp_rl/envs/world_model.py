@@ -17,6 +17,17 @@ any leading batch dims, as torchrl's planners need (they add a candidate dim and
   imagined yet: the predictions are zeros. With ``observe_predictions=False`` (what planners use)
   the predictions only feed the reward and are left out of the observation.
 * **reward and done** come from the predicted scene, see :class:`~pfp_rl.envs.scene_reward.SceneReward`.
+* **action-driven odometry** (``kinematics=``, a model with ``decoder.odometry``): each step's rigid flow is
+  the one of the speed and steering the action gives over the frame
+  (:class:`~pfp_rl.envs.ego_kinematics.EgoKinematics`, :class:`~pfp_rl.envs.imagination.ActionOdometryImaginationStep`),
+  not the last observed controls', so the imagined view moves as the candidate action moves the ego, and
+  the ego's speed rides along in ``("anchor", "speed")`` [*, 1] (at reset: the context's last ``"speed"``).
+  A model that is not action-conditioned then still imagines futures that depend on the action.
+* **residual actions** (``residual_actions=True``): the context carries a ``"prior_action"`` [*, 2] (a learned
+  policy's action at the present, say) and each step's ``"action"`` is a residual on it: the world model
+  executes ``clamp(prior + action, -1, 1)`` and the step pays ``residual_cost * |action|^2``. torchrl's
+  planners start their search at action 0, so they then start at the prior and leave it only where the
+  imagined future pays for it.
 
 Examples:
     >>> import torch
@@ -41,7 +52,8 @@ from torchrl.envs import ModelBasedEnvBase
 
 from pfp_rl import keys
 from pfp_rl.envs.bev import BEVSpec
-from pfp_rl.envs.imagination import PREDICTIONS, AnchoredImaginationStep, ImaginationStep
+from pfp_rl.envs.ego_kinematics import EgoKinematics
+from pfp_rl.envs.imagination import PREDICTIONS, ActionOdometryImaginationStep, AnchoredImaginationStep, ImaginationStep
 from pfp_rl.envs.scene_reward import SceneReward
 from pfp_rl.models.pfp_model import PFPModel
 
@@ -76,14 +88,22 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             metrics). With False they feed the reward and are dropped, so a rollout does not copy
             [*, H, C, H, W] maps: planners read only the reward (:class:`~pfp_rl.policies.PlanningPolicy`
             sets False; docs/PERFORMANCE.md has the measured gain).
+        kinematics: with a model whose flow starts from the ego's odometry, drive that odometry with each
+            step's action (see the module docstring), e.g. ``EgoKinematics.from_env(real_env)``; None: the
+            odometry reads the context's controls, as in training.
+        residual_actions, residual_cost: see the module docstring.
         device: defaults to the model's.
     """
 
     def __init__(self, model: PFPModel, *, context: TensorDictBase | Mapping | None = None,
                  reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
-                 observe_predictions: bool = True, device: torch.device | str | None = None) -> None:
+                 observe_predictions: bool = True, kinematics: EgoKinematics | None = None,
+                 residual_actions: bool = False, residual_cost: float = 1.0,
+                 device: torch.device | str | None = None) -> None:
         if not isinstance(model, PFPModel):
             raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.models.build_model, got {type(model).__name__}.")
+        if residual_cost < 0:
+            raise ValueError(f"residual_cost must be >= 0, got {residual_cost}.")
         unknown = [o for o in outputs if o not in PREDICTIONS]
         if unknown or not outputs:
             raise ValueError(f"outputs must be a non-empty subset of {PREDICTIONS}, got {tuple(outputs)}.")
@@ -97,7 +117,15 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         pred_keys = [(keys.PREDICTION, o) for o in outputs]
         action_in = [keys.ACTION] if io.action_conditioned else []
         present_path = model.present_path
-        if present_path is None:
+        if kinematics is not None:
+            if present_path is None or present_path.odometry is None:
+                raise ValueError("kinematics= drives the odometry of the model's present path with the action, but "
+                                 "this model has none (decoder.present_path and decoder.odometry must be True).")
+            step = TensorDictModule(
+                ActionOdometryImaginationStep(model.future_predictor, present_path, kinematics, outputs=outputs),
+                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, keys.ANCHOR_SPEED, keys.ACTION],
+                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_SPEED, *pred_keys])
+        elif present_path is None:
             step = TensorDictModule(ImaginationStep(model.future_predictor, model.decoders, outputs=outputs),
                                     in_keys=[keys.HIDDEN, keys.LATENT, *action_in], out_keys=[keys.HIDDEN, *pred_keys])
         else:  # the anchor rides along in the observation, the displacement grows step by step
@@ -113,6 +141,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         )
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
         self.io, self.outputs, self.observe_predictions = io, outputs, bool(observe_predictions)
+        self.kinematics = kinematics
+        self.residual_actions, self.residual_cost = bool(residual_actions), float(residual_cost)
+        if self.residual_actions and not self.action_conditioned:
+            raise ValueError("residual_actions=True plans residuals on a prior action, but this world model's futures "
+                             "do not depend on the action: use an action-conditioned model or kinematics=.")
         self.reward_module = reward
         self._anchoring = (present_path,)  # a stage of the world model already: not registered twice
         self._encoder = model.latent_encoder()
@@ -133,7 +166,10 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if self._anchoring[0] is not None:
             observation[keys.ANCHOR] = Composite({
                 "present": Unbounded((k + 1, h, w)), "keep": Unbounded((1, h, w)),
-                "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w))})
+                "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w)),
+                **({"speed": Unbounded((1,))} if self.kinematics is not None else {})})
+        if self.residual_actions:
+            observation[keys.PRIOR_ACTION] = Bounded(-1.0, 1.0, (io.action_dim,))
         if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
             observation[keys.PREDICTION] = Composite({o: Unbounded((channels[o], h, w)) for o in self.outputs})
         self.observation_spec = Composite(observation, device=self.device)
@@ -146,7 +182,9 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
 
     @property
     def action_conditioned(self) -> bool:
-        return self.io.action_conditioned
+        """Whether the imagined futures depend on the action: an action-conditioned future predictor, or the
+        odometry driven by it (``kinematics``)."""
+        return self.io.action_conditioned or self.kinematics is not None
 
     def set_context(self, context: TensorDictBase | Mapping | None) -> None:
         """The context used by :meth:`reset` calls that pass none (checked now)."""
@@ -201,6 +239,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         td = TensorDict({keys.PIXELS: pixels.to(self.device)}, batch_size=lead, device=self.device)
         if keys.LATENT in context.keys():
             td.set(keys.LATENT, context.get(keys.LATENT).to(self.device))
+        prior = self._checked_prior(context, lead) if self.residual_actions else None
         td = self._encoder(td)
         z_t = td.get(keys.DYNAMICS)[..., self.io.data.present_index, :, :, :]
         out = TensorDict(
@@ -212,16 +251,59 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if self._anchoring[0] is not None:
             odometry = ([context.get(key)[..., -past:, :].to(self.device) for key in (keys.SPEED, keys.STEERING)]
                         if self.io.odometry else [])
-            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry)
+            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry, with_odometry=self.kinematics is None)
             for name, value in anchor.items():
                 out.set((keys.ANCHOR, name), value)
+            if self.kinematics is not None:
+                out.set(keys.ANCHOR_SPEED, odometry[0][..., -1, :])
+        if prior is not None:
+            out.set(keys.PRIOR_ACTION, prior)
         out.update(self.full_done_spec.zero(lead))
         return out
 
+    def _checked_prior(self, context: TensorDictBase, lead: torch.Size) -> torch.Tensor:
+        a = self.io.action_dim
+        prior = context.get(keys.PRIOR_ACTION, None)
+        if prior is None or tuple(prior.shape) != (*lead, a):
+            raise ValueError(f"This world model plans residual actions (residual_actions=True): its context needs "
+                             f"'prior_action' [*batch, {a}] = {(*lead, a)} in [-1, 1], the action the residuals start "
+                             f"from; got {None if prior is None else tuple(prior.shape)}.")
+        return prior.to(self.device).clamp(-1.0, 1.0)
+
     def _step(self, tensordict: TensorDictBase) -> TensorDict:
-        if self.action_conditioned:
-            tensordict = tensordict.clone(recurse=False).set(keys.ACTION, self._checked_action(tensordict))
-        return super()._step(tensordict)
+        if not self.action_conditioned:
+            return super()._step(tensordict)
+        action = self._checked_action(tensordict)
+        executed, cost = self._executed(tensordict, action)
+        out = super()._step(tensordict.clone(recurse=False).set(keys.ACTION, executed))
+        return out if cost is None else out.set(keys.REWARD, out.get(keys.REWARD) - cost)
+
+    def _executed(self, tensordict: TensorDictBase, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The action the world model executes and, for residual actions, the residual's cost [*, 1]."""
+        if not self.residual_actions:
+            return action, None
+        executed = (tensordict.get(keys.PRIOR_ACTION) + action).clamp(-1.0, 1.0)
+        return executed, self.residual_cost * action.pow(2).sum(-1, keepdim=True)
+
+    @torch.no_grad()
+    def plan_return(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:
+        """The imagined return of fixed action sequences from ``state`` (a :meth:`reset` output), scored as
+        torchrl's planners score a candidate (no reward after an imagined crash), without the env's per-step
+        bookkeeping: to compare a few plans quickly.
+
+        Shapes:
+            state [*], actions [*, H, A] (clipped to [-1, 1]) -> return [*, 1]
+        """
+        td = state.clone()  # the world model writes each next state into td, nested entries included
+        total = torch.zeros(*state.batch_size, 1, device=self.device)
+        alive = torch.ones_like(total, dtype=torch.bool)
+        for i in range(actions.shape[-2]):
+            executed, cost = self._executed(td, actions[..., i, :].to(self.device).clamp(-1.0, 1.0))
+            td = self.world_model(td.set(keys.ACTION, executed))  # writes the next state into td
+            reward = td.get(keys.REWARD) if cost is None else td.get(keys.REWARD) - cost
+            total = total + reward * alive
+            alive = alive & ~td.get(keys.DONE)
+        return total
 
     def _checked_action(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The action [*batch, A], clipped to [-1, 1] as highway-env's ContinuousAction clips it; NaN, inf

@@ -77,8 +77,10 @@ class _ExpertAction(TensorDictModuleBase):
 
 
 def make_policy(name: PolicyName, model: PFPModel | None, env, *, planner: str = "cem",
-                reward: SceneReward | None = None, **planner_kwargs) -> TensorDictModuleBase:
-    """The policy ``name`` for ``env`` (a highway env made with ``expert=(name == "expert")``)."""
+                reward: SceneReward | None = None, prior: str | Path | PFPModel | None = None,
+                **planner_kwargs) -> TensorDictModuleBase:
+    """The policy ``name`` for ``env`` (a highway env made with ``expert=(name == "expert")``); a plan's
+    ``prior`` (a checkpoint or model) makes it plan residuals on that model's imitation policy."""
     if name not in POLICIES:
         raise ValueError(f"Unknown policy {name!r}; expected one of {POLICIES}.")
     if name == "expert":
@@ -87,14 +89,24 @@ def make_policy(name: PolicyName, model: PFPModel | None, env, *, planner: str =
         raise ValueError(f"The {name!r} policy needs a trained model: pass --checkpoint CKPT.")
     if name == "imitation":
         return ImitationPolicy.for_env(model, env)
-    return PlanningPolicy(model, planner=planner, reward=reward, **planner_kwargs)  # type: ignore[arg-type]
+    if reward is not None:
+        planner_kwargs["reward"] = reward
+    if prior is not None:
+        prior_model = prior if isinstance(prior, PFPModel) else load_model(prior)
+        seen, expected = tuple(prior_model.io.data.image_size), tuple(model.io.data.image_size)
+        if seen != expected or prior_model.io.data.frame_rate != model.io.data.frame_rate:
+            raise ValueError(f"The planner's prior sees {seen} px at {prior_model.io.data.frame_rate} Hz, its world model "
+                             f"{expected} px at {model.io.data.frame_rate} Hz: both read the same env, so pass a prior "
+                             "trained at the world model's image size and frame rate (or --prior none).")
+        planner_kwargs["prior"] = ImitationPolicy.for_env(prior_model, env)
+    return PlanningPolicy.for_env(model, env, planner=planner, **planner_kwargs)  # type: ignore[arg-type]
 
 
 def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PFPModel | None = None,
           scenario: str = "highway", episodes: int = 1, seed: int = 0, max_steps: int | None = None,
           command: str | None = None, planner: str = "cem", image_size: tuple[int, int] = (64, 64),
           metres_per_pixel: float | None = None, video_dir: str | Path | None = None, video_episodes: int = 1,
-          **planner_kwargs) -> list[EpisodeResult]:
+          prior: str | Path | PFPModel | None = None, **planner_kwargs) -> list[EpisodeResult]:
     """Run ``episodes`` closed-loop episodes of ``policy`` and return their metrics.
 
     Args:
@@ -108,6 +120,8 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
         metres_per_pixel: view scale (default: the scenario's, as `pfp-rl collect` records expert data;
             the control head of a policy learns from each scenario at the scale of its data).
         video_dir: write ``{policy}_{scenario}_ep{k}.gif`` for the first ``video_episodes`` episodes.
+        prior: with "plan", the imitation policy (a checkpoint or model) whose action the planner corrects
+            (:class:`PlanningPolicy`'s ``prior``); None: the planner searches absolute actions.
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}.")
@@ -123,7 +137,7 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
                                              command=command))
     session = env.base_env.session
     reward = SceneReward.from_bev_spec(session.spec) if model is not None else None
-    actor = make_policy(policy, model, env, planner=planner, reward=reward, **planner_kwargs)
+    actor = make_policy(policy, model, env, planner=planner, reward=reward, prior=prior, **planner_kwargs)
     limit = session.frame_limit
     steps_cap = min(limit, max_steps) if max_steps else limit
     results = []

@@ -179,14 +179,15 @@ class PresentAnchoredDecoders(nn.Module):
         return unflatten_batch(self.present_flow(previous, current), lead)
 
     def anchor(self, pixels: torch.Tensor, speed: torch.Tensor | None = None,
-               steering: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+               steering: torch.Tensor | None = None, *, with_odometry: bool = True) -> dict[str, torch.Tensor]:
         """What every future frame is anchored on, computed once from the context.
 
         Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
         ([*, 1, H, W]: 1 - p(pinned class), or ones) and ``observed_flow`` ([*, 2, H, W]: the flow the
         estimator saw from t-1 to t plus the odometry's flow of the frame it reads, or zeros), from pixels
         [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame
-        ``odometry_frame``'s are read).
+        ``odometry_frame``'s are read). ``with_odometry=False`` leaves the odometry's flow out (imagined
+        rollouts that add each step's own, :class:`~pfp_rl.envs.imagination.ActionOdometryImaginationStep`).
         """
         logits, log_depth = self.present(pixels)
         keep = torch.ones_like(log_depth)
@@ -194,7 +195,7 @@ class PresentAnchoredDecoders(nn.Module):
             keep = 1.0 - logits.softmax(-3)[..., self.pinned_class : self.pinned_class + 1, :, :]
         observed = (self.observed_flow(pixels) if self.present_flow is not None
                     else torch.zeros(*log_depth.shape[:-3], 2, *log_depth.shape[-2:], device=log_depth.device))
-        if self.odometry is not None:
+        if self.odometry is not None and with_odometry:
             if speed is None or steering is None:
                 raise ValueError("This model's flow starts from the ego's odometry (decoder.odometry=True): pass "
                                  "'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
@@ -203,10 +204,16 @@ class PresentAnchoredDecoders(nn.Module):
             observed = observed + self.odometry(speed, steering)
         return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
 
-    def corrections(self, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def corrections(self, g: torch.Tensor, *, depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """From future features g [*, C_d, h, w]: (logit correction [*, K, H, W], log-depth correction
-        [*, 1, H, W], flow [*, 2, H, W] before the observed flow and the pin)."""
-        seg_correction, depth_correction, flow = self.decoders.decode(g, FutureDecoders.HEADS, positive_depth=False)
+        [*, 1, H, W], flow [*, 2, H, W] before the observed flow and the pin). ``depth=False`` skips the depth
+        decoder (a third of the decoding) and returns a zero depth correction: for rollouts that do not
+        read depth, such as a planner's."""
+        if depth:
+            seg_correction, depth_correction, flow = self.decoders.decode(g, FutureDecoders.HEADS, positive_depth=False)
+        else:
+            seg_correction, flow = self.decoders.decode(g, ("segmentation", "flow"))
+            depth_correction = torch.zeros_like(flow[..., :1, :, :])
         if self.rigid_flow is not None:
             flow = flow + self.rigid_flow(g)
         return seg_correction, depth_correction, flow
@@ -235,10 +242,11 @@ class PresentAnchoredDecoders(nn.Module):
                                dim=-3)
         return logits, depth, flow, displacement
 
-    def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor
-             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts)."""
-        return self.anchored_step(anchor, *self.corrections(g), displacement)
+    def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor, *,
+             depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts); ``depth=False``:
+        the depth returned is the present's, moved but not corrected (see :meth:`corrections`)."""
+        return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement)
 
     def forward(self, g: torch.Tensor, pixels: torch.Tensor, speed: torch.Tensor | None = None,
                 steering: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

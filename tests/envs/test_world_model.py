@@ -15,6 +15,7 @@ from torchrl.objectives.value import TDLambdaEstimator
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import EGO, OFF_ROAD, ROAD, VEHICLE, BEVSpec
+from pfp_rl.envs.ego_kinematics import EgoKinematics
 from pfp_rl.envs.scene_reward import RewardWeights, SceneReward, ego_ring_mask
 from pfp_rl.envs.world_model import PFPWorldModelEnv
 from pfp_rl.models import build_model
@@ -288,3 +289,75 @@ def test_an_odometry_world_model_reads_the_present_speed_and_steering():
     assert _rollout(env, state, 3, torch.zeros(2)).shape == (2, 3)
     single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1)})
     check_env_specs(PFPWorldModelEnv(model, context=single))
+
+
+def _odometry_model():
+    """Not action-conditioned; its odometry map moves the view 0.3 px down per m/s of speed, nothing else."""
+    config = CFG.replace(future={"action_conditioning": False}, decoder={"present_path": "warp", "odometry": True})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.3, 0.0]]))
+    return model
+
+
+def test_action_driven_odometry_moves_the_view_as_the_action_moves_the_ego():
+    env = PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(frame_rate=5, ticks=3))
+    assert env.action_conditioned  # through the odometry, though the future predictor reads no action
+    context = _context(2).update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1)})
+    state = env.reset(context)
+    assert state[keys.ANCHOR_OBSERVED_FLOW].abs().max().item() == 0.0  # each step adds its own odometry
+    assert state[keys.ANCHOR_SPEED].tolist() == [[8.0], [8.0]]
+    out = _rollout(env, state, 3, torch.tensor([1.0, 0.0]))  # full throttle: +5 m/s^2, +1 m/s per frame
+    assert out["next", keys.ANCHOR_SPEED][0, :, 0].tolist() == pytest.approx([9.0, 10.0, 11.0])
+    # the zero-initialised flow head adds nothing: the flow is the odometry of the frame's mean speed
+    recorded = torch.tensor([8.0, 9.0, 10.0]) + 4 / 6
+    flow = out["next", keys.PRED_FLOW][0]
+    assert flow[:, 1].mean((-1, -2)).tolist() == pytest.approx((0.3 * recorded).tolist(), rel=1e-5)
+    assert flow[:, 0].abs().max().item() < 1e-6
+    braking = _rollout(env, env.reset(context), 3, torch.tensor([-1.0, 0.0]))
+    assert braking["next", keys.PRED_FLOW][0, -1, 1].mean().item() == pytest.approx(0.3 * (6.0 - 4 / 6), rel=1e-5)
+    assert not torch.allclose(braking["next", keys.PRED_SEGMENTATION], out["next", keys.PRED_SEGMENTATION])
+    single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1)})
+    check_env_specs(PFPWorldModelEnv(_odometry_model(), context=single, kinematics=EgoKinematics()))
+
+
+def test_action_driven_odometry_needs_a_model_with_odometry(model):
+    with pytest.raises(ValueError, match="decoder.present_path and decoder.odometry must be True"):
+        PFPWorldModelEnv(model, kinematics=EgoKinematics())
+
+
+def test_residual_actions_start_at_the_prior_and_pay_for_leaving_it():
+    env = PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(frame_rate=5, ticks=3), residual_actions=True,
+                           residual_cost=2.0)
+    context = _context(2).update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1)})
+    with pytest.raises(ValueError, match=r"needs 'prior_action' \[\*batch, 2\] = \(2, 2\)"):
+        env.reset(context)
+    context.set(keys.PRIOR_ACTION, torch.tensor([[1.0, 0.0], [1.0, 0.0]]))  # full throttle
+    at_prior = _rollout(env, env.reset(context), 3, torch.zeros(2))
+    assert at_prior["next", keys.ANCHOR_SPEED][0, :, 0].tolist() == pytest.approx([9.0, 10.0, 11.0])
+    assert at_prior["next", keys.PRIOR_ACTION].eq(torch.tensor([1.0, 0.0])).all()  # carried along the rollout
+    absolute = PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(frame_rate=5, ticks=3))
+    reference = _rollout(absolute, absolute.reset(context.exclude(keys.PRIOR_ACTION)), 3, torch.tensor([0.0, 0.0]))
+    braking = _rollout(env, env.reset(context), 3, torch.tensor([-1.0, 0.0]))  # 1 + (-1): the throttle released
+    assert braking["next", keys.ANCHOR_SPEED][0, :, 0].tolist() == pytest.approx([8.0, 8.0, 8.0])
+    assert braking["next", keys.REWARD].flatten().tolist() == pytest.approx(
+        (reference["next", keys.REWARD] - 2.0).flatten().tolist(), abs=1e-5)  # 2.0 * |(-1, 0)|^2 per step
+    with pytest.raises(ValueError, match="residual_cost must be >= 0"):
+        PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(), residual_actions=True, residual_cost=-1.0)
+    single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1),
+                                keys.PRIOR_ACTION: torch.tensor([0.5, -0.2])})
+    check_env_specs(PFPWorldModelEnv(_odometry_model(), context=single, kinematics=EgoKinematics(), residual_actions=True))
+
+
+def test_plan_return_scores_fixed_plans_as_the_env_steps_them():
+    env = PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(frame_rate=5, ticks=3), residual_actions=True)
+    context = _context(2).update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1),
+                                  keys.PRIOR_ACTION: torch.zeros(2, 2)})
+    state = env.reset(context)
+    before = state.clone()
+    plans = torch.tensor([[[0.0, 0.0]] * 3, [[0.5, -0.3]] * 3])  # [2, H = 3, 2]
+    scored = env.plan_return(state, plans)
+    stepped = torch.stack([_rollout(env, env.reset(context[i:i + 1]), 3, plans[i, 0])["next", keys.REWARD][0].sum(0)
+                           for i in range(2)])
+    assert scored.shape == (2, 1) and torch.allclose(scored, stepped, atol=1e-5)
+    assert (state == before).all()  # the state it started from is left as it was

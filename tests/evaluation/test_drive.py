@@ -90,7 +90,7 @@ def test_imagine_along_an_episode():
 def test_cli_drive_plan(checkpoint, tmp_path):
     out = tmp_path / "drive.md"
     cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
-           "--policy", "plan", "--planner", "mppi", "--checkpoint", str(checkpoint), "--episodes", "1",
+           "--policy", "plan", "--planner", "mppi", "--checkpoint", str(checkpoint), "--prior", "none", "--episodes", "1",
            "--max-steps", "2", "--candidates", "6", "--top-k", "2", "--optim-steps", "1", "--output", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
     assert proc.returncode == 0, proc.stderr
@@ -161,3 +161,39 @@ def test_imagine_along_reads_the_controls_the_model_was_trained_on(controls, rea
         changed[row] = torch.tensor([9.0, 0.2])
         moved = not torch.equal(imagine_along(model, pixels, torch.zeros(6, 2), odometry=changed)[s], base)
         assert moved == (row == s + read), (controls, row)
+
+
+def test_a_planner_on_a_forecaster_corrects_an_imitation_prior(tmp_path, checkpoint):
+    # a model that is not action-conditioned: the candidate actions drive its odometry (kinematics from the env)
+    config = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "forecaster.pt", model=build_model(config), rng=False)
+    results = drive("plan", checkpoint=path, prior=checkpoint, scenario="intersection", episodes=1, max_steps=2,
+                    num_candidates=6, top_k=2, optim_steps=1)
+    assert results[0].steps == 2 and results[0].decision_ms > 0
+
+
+@pytest.mark.slow
+def test_cli_drive_prior_needs_the_planner(checkpoint):
+    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
+           "--policy", "imitation", "--checkpoint", str(checkpoint), "--prior", str(checkpoint), "--episodes", "1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 2 and "--prior is the imitation policy a planner corrects" in proc.stderr
+
+
+@pytest.mark.slow
+def test_cli_drive_plan_defaults_to_the_forecaster_correcting_the_shipped_policy():
+    cmd = [sys.executable, "-c", "import sys; from pfp_rl.cli import main; sys.exit(main())", "drive",
+           "--policy", "plan", "--scenario", "roundabout", "--episodes", "1", "--max-steps", "2"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert "shipped model checkpoint" in proc.stdout and "cpu.pt" in proc.stdout
+    assert "shipped policy checkpoint" in proc.stdout and "cpu_policy.pt" in proc.stdout
+    assert "| plan | roundabout |" in proc.stdout
+
+
+def test_a_prior_at_another_image_size_is_refused(checkpoint):
+    from pfp_rl.study import default_checkpoint
+
+    with pytest.raises(ValueError, match=r"prior sees \(32, 32\) px .* world model \(64, 64\) px"):
+        drive("plan", checkpoint=default_checkpoint("model"), prior=checkpoint, scenario="highway", episodes=1, max_steps=1)

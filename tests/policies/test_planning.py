@@ -1,5 +1,6 @@
 """The planner's behaviour: torchrl's CEM and MPPI over PFPWorldModelEnv steer around a car that lane
-keeping would hit, in a constructed imagined scene.
+keeping would hit, in a constructed imagined scene; and over a world model whose odometry the candidate
+actions drive (``kinematics``), it brakes for a stopped car that keeping its speed would hit.
 
 The scene replaces two parts of a real :class:`PFPModel` by hand-written ones, so that the imagined
 future is known exactly: the future predictor integrates the steering into the ego's lateral offset
@@ -16,13 +17,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl.envs.utils import step_mdp
 
 from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.envs.bev import ROAD, VEHICLE, BEVSpec
+from pfp_rl.envs.ego_kinematics import EgoKinematics
 from pfp_rl.envs.scene_reward import SceneReward, ego_ring_mask
 from pfp_rl.envs.world_model import PFPWorldModelEnv
-from pfp_rl.models import PFPModel, build_parts
+from pfp_rl.models import PFPModel, build_model, build_parts
 from pfp_rl.policies import PlanningPolicy
 
 CFG = PFPConfig.preset("debug").replace(future={"action_conditioning": True})
@@ -100,3 +103,88 @@ def test_the_planner_steers_around_the_car(planner):
     steering = float(policy(td)[keys.ACTION][1])
     assert abs(steering) > 0.5, steering
     assert _imagined_return(model, steering) > _imagined_return(model, 0.0) + 20
+
+
+class StoppedCarAhead(nn.Module):
+    """Present heads that see road everywhere and (with ``car``) a stopped car in the ego's lane, its rear 8 m ahead."""
+
+    def __init__(self, car: bool = True) -> None:
+        super().__init__()
+        forward, right = (torch.as_tensor(x, dtype=torch.float32).reshape(SPEC.image_size) for x in SPEC.ego_grid())
+        self.register_buffer("car", (forward >= 8.0) & (forward <= 13.0) & (right.abs() <= 1.0) & car)
+
+    def forward(self, features: torch.Tensor):
+        n, (h, w) = features.shape[0], SPEC.image_size
+        logits = torch.full((n, CFG.data.num_classes, h, w), -10.0)
+        logits[:, ROAD] = 0.0
+        logits[:, VEHICLE] = torch.where(self.car, 20.0, -10.0)
+        return logits, torch.ones(n, 1, h, w)
+
+
+def _odometry_scene_model(car: bool = True) -> PFPModel:
+    """Not action-conditioned: only the odometry, as the candidate action drives it, moves the imagined view
+    (1 m/px, 5 Hz: the static scene moves v / 5 px down the view per frame at v m/s)."""
+    config = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "odometry": True})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, 0.0], [0.0, 0.0], [0.2, 0.0]]))
+    model.present_path.present_heads = StoppedCarAhead(car)
+    return model
+
+
+def _odometry_return(policy: PlanningPolicy, acceleration: float, context: TensorDict, steps: int = 5) -> float:
+    world = policy.world
+    state, total = world.reset(context), 0.0
+    for _ in range(steps):
+        state = world.step(state.set(keys.ACTION, torch.tensor([[acceleration, 0.0]])))
+        total += float(state["next", keys.REWARD])
+        state = step_mdp(state)
+    return total
+
+
+class KeepGoing(nn.Module):
+    """A prior policy that keeps its speed and lane: action (0, 0), what lane keeping at cruise speed does."""
+
+    def forward(self, tensordict):
+        return tensordict.set(keys.ACTION, torch.zeros(*tensordict.batch_size, 2))
+
+
+SPEED = torch.full((1,), 6.0)
+OBSERVATION = TensorDict({keys.PIXELS: torch.zeros(3, *SPEC.image_size, dtype=torch.uint8),
+                          "is_init": torch.ones(1, dtype=torch.bool), keys.SPEED: SPEED, keys.STEERING: torch.zeros(1)})
+
+
+def _odometry_planner(planner: str, car: bool = True, **kwargs) -> PlanningPolicy:
+    torch.manual_seed(0)
+    return PlanningPolicy(_odometry_scene_model(car), planner=planner, horizon=5, optim_steps=5, num_candidates=64,
+                          top_k=8, reward=SceneReward.from_bev_spec(SPEC), kinematics=EgoKinematics(frame_rate=5, ticks=3),
+                          **kwargs)
+
+
+@pytest.mark.parametrize("planner", ["cem", "mppi"])
+def test_the_planner_brakes_for_a_stopped_car_through_the_action_driven_odometry(planner):
+    policy = _odometry_planner(planner)
+    td = OBSERVATION.clone()
+    context = TensorDict({keys.PIXELS: torch.zeros(1, CFG.data.past_frames, 3, *SPEC.image_size),
+                          keys.SPEED: SPEED.expand(1, CFG.data.past_frames, 1),
+                          keys.STEERING: torch.zeros(1, CFG.data.past_frames, 1)}, [1])
+    with torch.no_grad():
+        keep_speed, brake = _odometry_return(policy, 0.0, context), _odometry_return(policy, -1.0, context)
+        assert keep_speed < brake - 1.0  # at 6 m/s the car reaches the ring by the 4th frame; braking stops 3.3 m later
+        acceleration = float(policy(td)[keys.ACTION][0])
+        assert acceleration < -0.3, acceleration
+        assert _odometry_return(policy, acceleration, context) > keep_speed + 1.0
+
+
+@pytest.mark.parametrize("planner", ["cem", "mppi"])
+def test_a_planner_on_a_prior_keeps_it_on_a_free_road_and_brakes_where_it_would_hit_the_car(planner):
+    from tensordict.nn import TensorDictModule
+
+    prior = TensorDictModule(KeepGoing(), in_keys=[], out_keys=[])
+    prior.forward = KeepGoing().forward  # writes the action itself
+    with torch.no_grad():
+        options = dict(prior=prior, residual_cost=0.2, prior_margin=0.5)
+        free = _odometry_planner(planner, car=False, **options)(OBSERVATION.clone())[keys.ACTION]
+        blocked = _odometry_planner(planner, **options)(OBSERVATION.clone())[keys.ACTION]
+    assert free.tolist() == [0.0, 0.0]  # nothing to avoid: no residual beats the prior by the margin
+    assert blocked[0].item() < -0.3, blocked  # the prior would drive into the stopped car
