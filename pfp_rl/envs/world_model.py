@@ -25,7 +25,8 @@ any leading batch dims, as torchrl's planners need (they add a candidate dim and
   A model that is not action-conditioned then still imagines futures that depend on the action.
 * **residual actions** (``residual_actions=True``): the context carries a ``"prior_action"`` [*, 2] (a learned
   policy's action at the present, say) and each step's ``"action"`` is a residual on it: the world model
-  executes ``clamp(prior + action, -1, 1)`` and the step pays ``residual_cost * |action|^2``. torchrl's
+  executes ``clamp(prior + action, -1, 1)`` and the step pays ``sum_i residual_cost_i * action_i^2`` (one weight,
+  or one per action dimension: acceleration, steering). torchrl's
   planners start their search at action 0, so they then start at the prior and leave it only where the
   imagined future pays for it.
 
@@ -98,12 +99,14 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
     def __init__(self, model: PFPModel, *, context: TensorDictBase | Mapping | None = None,
                  reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
                  observe_predictions: bool = True, kinematics: EgoKinematics | None = None,
-                 residual_actions: bool = False, residual_cost: float = 1.0,
+                 residual_actions: bool = False, residual_cost: float | Sequence[float] = 1.0,
                  device: torch.device | str | None = None) -> None:
         if not isinstance(model, PFPModel):
             raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.models.build_model, got {type(model).__name__}.")
-        if residual_cost < 0:
-            raise ValueError(f"residual_cost must be >= 0, got {residual_cost}.")
+        cost = torch.as_tensor(residual_cost, dtype=torch.float32).flatten()
+        if cost.numel() not in (1, model.io.action_dim) or bool((cost < 0).any()):
+            raise ValueError(f"residual_cost must be one weight >= 0 or one per action dimension "
+                             f"({model.io.action_dim}), got {residual_cost}.")
         unknown = [o for o in outputs if o not in PREDICTIONS]
         if unknown or not outputs:
             raise ValueError(f"outputs must be a non-empty subset of {PREDICTIONS}, got {tuple(outputs)}.")
@@ -142,7 +145,8 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
         self.io, self.outputs, self.observe_predictions = io, outputs, bool(observe_predictions)
         self.kinematics = kinematics
-        self.residual_actions, self.residual_cost = bool(residual_actions), float(residual_cost)
+        self.residual_actions = bool(residual_actions)
+        self.residual_cost = cost.to(self.device)  # [1] or [A]
         if self.residual_actions and not self.action_conditioned:
             raise ValueError("residual_actions=True plans residuals on a prior action, but this world model's futures "
                              "do not depend on the action: use an action-conditioned model or kinematics=.")
@@ -283,7 +287,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if not self.residual_actions:
             return action, None
         executed = (tensordict.get(keys.PRIOR_ACTION) + action).clamp(-1.0, 1.0)
-        return executed, self.residual_cost * action.pow(2).sum(-1, keepdim=True)
+        return executed, (self.residual_cost.to(action.dtype) * action.pow(2)).sum(-1, keepdim=True)
 
     @torch.no_grad()
     def plan_return(self, state: TensorDictBase, actions: torch.Tensor) -> torch.Tensor:

@@ -2,6 +2,7 @@
 :class:`~pfp_rl.envs.world_model.PFPWorldModelEnv`, re-planning at every step of the real env."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Literal
 
 import torch
@@ -42,7 +43,7 @@ class PlanningPolicy(HistoryPolicy):
 
     With a ``prior`` (a policy, e.g. :class:`~pfp_rl.policies.ImitationPolicy`), the planner searches residuals
     on the prior's action at the present, held over the horizon, at ``residual_cost`` per unit of squared
-    residual and step (``PFPWorldModelEnv(residual_actions=True)``): its search starts at the prior's action
+    residual and step (one weight, or one per action dimension) (``PFPWorldModelEnv(residual_actions=True)``): its search starts at the prior's action
     and leaves it only where the imagined futures pay for it, so the world model corrects the learned policy
     instead of replacing it. The planner's residual is then held over the horizon and imagined beside the
     prior's own action; it replaces the prior only where its imagined return (its residual's cost included)
@@ -72,7 +73,7 @@ class PlanningPolicy(HistoryPolicy):
                  optim_steps: int = 1, num_candidates: int = 6, top_k: int = 2, temperature: float = 1.0,
                  gamma: float = 0.99, lmbda: float = 0.95, latent: Literal["mean", "sample"] = "mean",
                  reward: SceneReward | None = None, kinematics: EgoKinematics | None = None,
-                 prior: TensorDictModuleBase | None = None, residual_cost: float = 1.0,
+                 prior: TensorDictModuleBase | None = None, residual_cost: float | Sequence[float] = 1.0,
                  prior_margin: float = 1.0) -> None:
         super().__init__(model)
         if not model.io.action_conditioned and kinematics is None:

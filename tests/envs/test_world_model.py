@@ -342,8 +342,15 @@ def test_residual_actions_start_at_the_prior_and_pay_for_leaving_it():
     assert braking["next", keys.ANCHOR_SPEED][0, :, 0].tolist() == pytest.approx([8.0, 8.0, 8.0])
     assert braking["next", keys.REWARD].flatten().tolist() == pytest.approx(
         (reference["next", keys.REWARD] - 2.0).flatten().tolist(), abs=1e-5)  # 2.0 * |(-1, 0)|^2 per step
-    with pytest.raises(ValueError, match="residual_cost must be >= 0"):
-        PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(), residual_actions=True, residual_cost=-1.0)
+    per_dimension = PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(frame_rate=5, ticks=3),
+                                     residual_actions=True, residual_cost=(2.0, 8.0))
+    swerving = _rollout(per_dimension, per_dimension.reset(context), 3, torch.tensor([-1.0, 0.5]))
+    steered = _rollout(absolute, absolute.reset(context.exclude(keys.PRIOR_ACTION)), 3, torch.tensor([0.0, 0.5]))
+    assert swerving["next", keys.REWARD].flatten().tolist() == pytest.approx(
+        (steered["next", keys.REWARD] - (2.0 + 8.0 * 0.25)).flatten().tolist(), abs=1e-5)
+    for bad in (-1.0, (1.0, 2.0, 3.0)):
+        with pytest.raises(ValueError, match="residual_cost must be one weight >= 0 or one per action dimension"):
+            PFPWorldModelEnv(_odometry_model(), kinematics=EgoKinematics(), residual_actions=True, residual_cost=bad)
     single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1),
                                 keys.PRIOR_ACTION: torch.tensor([0.5, -0.2])})
     check_env_specs(PFPWorldModelEnv(_odometry_model(), context=single, kinematics=EgoKinematics(), residual_actions=True))
