@@ -141,6 +141,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--perception-from", default=None, metavar="CKPT",
                    help="start from this checkpoint's pre-trained, frozen perception instead of pre-training "
                         "(e.g. another run's checkpoints/perception.pt)")
+    p.add_argument("--init-from", default=None, metavar="CKPT",
+                   help="fine-tune: start every weight from this checkpoint of the same model config (e.g. the "
+                        "shipped pfp_rl/assets/cpu.pt), its perception frozen, no pre-training")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -153,7 +156,7 @@ def run(args: argparse.Namespace) -> int:
     result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
                    resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
                    time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile,
-                   perception_from=args.perception_from)
+                   perception_from=args.perception_from, init_from=args.init_from)
     if result.rank_digests and len(result.rank_digests) > 1 and len(set(result.rank_digests)) > 1:
         print("pfp-rl train: warning: ranks ended with different weights", file=sys.stderr)
     if os.environ.get("RANK", "0") == "0":

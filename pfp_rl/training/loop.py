@@ -192,6 +192,7 @@ def train(
     eval_sequences: int = 16,
     compile: bool = False,
     perception_from: str | Path | None = None,
+    init_from: str | Path | None = None,
 ) -> TrainResult:
     """Train ``config``'s model and write checkpoints, logs and a summary under ``out``.
 
@@ -216,18 +217,24 @@ def train(
         perception_from: a checkpoint with a pre-trained perception (:func:`pfp_rl.training.checkpoint.
             load_perception`, e.g. another run's ``checkpoints/perception.pt``) to start from, frozen,
             instead of pre-training one: every variant of a study shares one perception.
+        init_from: a checkpoint of the same model config to fine-tune (e.g. the shipped ``cpu.pt``): every weight
+            starts as its, its perception stays frozen, no pre-training runs, and with ``decoder.odometry`` the
+            odometry map is re-fitted to this run's data before the first step, as in any fresh run. A
+            resumed run continues from its own checkpoint instead.
 
     Raises:
         TrainingDiverged: the loss or gradient became NaN/inf; the last good checkpoint is kept.
         CheckpointError: ``resume`` with a missing, truncated or incompatible checkpoint.
         ValueError: data that does not fit the config (resolution, classes, too short episodes).
     """
+    if init_from is not None and perception_from is not None:
+        raise ValueError("init_from already brings a frozen perception: pass init_from or perception_from, not both.")
     info = init_distributed(device)
     try:
         return _train(config, info, sample=sample, eval_batches=eval_batches, data=data, eval_data=eval_data,
                       out=Path(out), resume=resume, time_budget_s=time_budget_s, progress=progress,
                       tensorboard=tensorboard, eval_sequences=eval_sequences, compile=compile,
-                      perception_from=perception_from)
+                      perception_from=perception_from, init_from=init_from)
     finally:
         close_distributed(info)
 
@@ -294,13 +301,27 @@ def _model_to_train(config: PFPConfig, info: DistInfo, payload: dict | None, *, 
     return model
 
 
+def _initialised_from(model: PFPModel, config: PFPConfig, path: str | Path) -> None:
+    """Every weight of ``model`` from the checkpoint at ``path`` (same model config), the perception frozen."""
+    source = str(path)
+    payload = load_checkpoint(path, map_location=next(model.parameters()).device)
+    check_same_config(checkpoint_config(payload, source=source), config, source=source)
+    load_state(model, payload["model"], source=source)
+    model.freeze_perception()
+
+
 def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, payload: dict | None, *, sample,
-                       eval_batches, loggers: _Loggers, perception_from, progress: bool, ckpt_path: Path) -> bool:
-    """Whether the perception is frozen: a resumed run's as it was, one loaded from ``perception_from``, or
-    one pre-trained here (``config.train.pretrain_steps`` > 0) and saved beside the checkpoints."""
+                       eval_batches, loggers: _Loggers, perception_from, init_from, progress: bool,
+                       ckpt_path: Path) -> bool:
+    """Whether the perception is frozen: a resumed run's as it was, a fine-tuned model's (``init_from``), one
+    loaded from ``perception_from``, or one pre-trained here (``config.train.pretrain_steps`` > 0) and saved
+    beside the checkpoints."""
     tc = config.train
     if payload is not None:
         return bool(payload["extra"].get("perception_frozen"))
+    if init_from is not None:
+        _initialised_from(model, config, init_from)
+        return True
     if perception_from is not None:
         load_perception(model, perception_from)
         return True
@@ -380,7 +401,7 @@ def _optimise(train_loss, batch: TensorDictBase, optimizer: torch.optim.Optimize
 
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,
            time_budget_s: float | None, progress: bool, tensorboard: bool | None,
-           eval_sequences: int, compile: bool, perception_from) -> TrainResult:
+           eval_sequences: int, compile: bool, perception_from, init_from) -> TrainResult:
     ckpt_path = out / "checkpoints" / "latest.pt"
     payload = _resumed_payload(ckpt_path, info, resume=resume)
     if sample is None and data is not None:
@@ -396,7 +417,7 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     loggers = _Loggers(out, enabled=main, tensorboard=tensorboard)
     start = time.monotonic()
     frozen = _frozen_perception(model, config, info, payload, sample=sample, eval_batches=eval_batches,
-                                loggers=loggers, perception_from=perception_from, progress=progress,
+                                loggers=loggers, perception_from=perception_from, init_from=init_from, progress=progress,
                                 ckpt_path=ckpt_path)
     if payload is None and config.decoder.odometry:
         _calibrate(model, info, sample, loggers, seed=tc.seed)

@@ -99,6 +99,23 @@ def test_pretraining_steps_at_its_own_learning_rate(tmp_path):
     assert moved(cfg, "at_lr") > 1e-3 > 1e-5 > moved(cfg.replace(train={"pretrain_lr": 1e-6}), "at_pretrain_lr")
 
 
+def test_a_fine_tuning_run_starts_from_every_weight_of_the_checkpoint(tmp_path):
+    cfg = _config(pretrain_steps=1, steps=2).replace(decoder={"present_path": "warp", "pinned_class": 4})
+    first = _train(cfg, tmp_path / "first")
+    # lr 1e-20: Adam moves each weight by about that, so every parameter must still be the first run's
+    tuned = _train(cfg.replace(train={"seed": 1, "lr": 1e-20, "pretrain_steps": 5}), tmp_path / "tuned",
+                   init_from=first.checkpoint)
+    a, b = load_model(first.checkpoint), load_model(tuned.checkpoint)
+    for (name, x), y in zip(a.named_parameters(), b.parameters()):
+        assert torch.allclose(x, y, rtol=0, atol=1e-15), name
+    assert not any(p.requires_grad for p in b.parts["perception"].semantic.parameters())
+    assert not (tmp_path / "tuned" / "logs" / "scalars" / "pretrain").exists()  # no pre-training of its own
+    with pytest.raises(CheckpointError, match="another model config"):
+        _train(cfg.replace(decoder={"pinned_class": -1}), tmp_path / "other", init_from=first.checkpoint)
+    with pytest.raises(ValueError, match="init_from or perception_from, not both"):
+        _train(cfg, tmp_path / "both", init_from=first.checkpoint, perception_from=first.checkpoint)
+
+
 def test_perception_from_a_run_without_pretraining_is_a_clear_error(tmp_path):
     first = _train(_config(steps=1), tmp_path / "first")
     with pytest.raises(CheckpointError, match="holds no pre-trained perception"):
