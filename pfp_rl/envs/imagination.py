@@ -60,17 +60,16 @@ class ActionOdometryImaginationStep(nn.Module):
         if decoders.odometry is None or not decoders.warp:
             raise ValueError("Action-driven odometry needs a present path that warps along an odometry flow "
                              "(decoder.present_path, decoder.warp and decoder.odometry all True).")
-        self.predictor, self.decoders, self.kinematics = predictor, decoders, kinematics
-        self.outputs = tuple(outputs)
+        self.anchored = AnchoredImaginationStep(predictor, decoders, outputs=outputs)
+        self.kinematics = kinematics
 
     def forward(self, hidden, latent, present, keep, observed_flow, displacement, speed, action):
-        g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
         frame_speed, steering, next_speed = self.kinematics(action, speed)
-        ego_motion = self.decoders.odometry(frame_speed.to(observed_flow.dtype), steering.to(observed_flow.dtype))
-        anchor = {"present": present, "keep": keep, "observed_flow": observed_flow + ego_motion}
-        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement, depth="depth" in self.outputs)
-        decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
-        return (hidden, displacement, next_speed, *(decoded[o] for o in self.outputs))
+        odometry = self.anchored.decoders.odometry
+        ego_motion = odometry(frame_speed.to(observed_flow.dtype), steering.to(observed_flow.dtype))
+        hidden, displacement, *decoded = self.anchored(hidden, latent, present, keep, observed_flow + ego_motion,
+                                                       displacement, action)
+        return (hidden, displacement, next_speed, *decoded)
 
 
 class ImaginationStep(nn.Module):

@@ -286,28 +286,25 @@ def _with_recorded_scale(config: PFPConfig, data, payload: dict | None, *, sourc
     return with_camera_scale(config, data)
 
 
-def _model_to_train(config: PFPConfig, info: DistInfo, payload: dict | None, *, source: str) -> PFPModel:
-    """The model, with the checkpoint's weights when resuming from ``payload``."""
+def _model_to_train(config: PFPConfig, info: DistInfo, payload: dict | None, *, source: str,
+                    init_from: str | Path | None = None) -> PFPModel:
+    """The model, with the checkpoint's weights when resuming from ``payload``, else with those of the
+    checkpoint at ``init_from`` (if any), its perception frozen."""
     if info.distributed:
         torch.set_num_threads(max(1, torch.get_num_threads() // info.world_size))
     torch.manual_seed(config.train.seed)  # identical initial weights on every rank
     model = build_model(config, latent_source="present").to(info.device)
-    if payload is None:
+    if payload is not None:
+        frozen = bool(payload["extra"].get("perception_frozen"))
+    elif init_from is not None:  # a fine-tuned model keeps the perception it brings
+        payload, source, frozen = load_checkpoint(init_from, map_location=info.device), str(init_from), True
+    else:
         return model
     check_same_config(checkpoint_config(payload, source=source), config, source=source)
     load_state(model, payload["model"], source=source)
-    if payload["extra"].get("perception_frozen"):
+    if frozen:
         model.freeze_perception()
     return model
-
-
-def _initialised_from(model: PFPModel, config: PFPConfig, path: str | Path) -> None:
-    """Every weight of ``model`` from the checkpoint at ``path`` (same model config), the perception frozen."""
-    source = str(path)
-    payload = load_checkpoint(path, map_location=next(model.parameters()).device)
-    check_same_config(checkpoint_config(payload, source=source), config, source=source)
-    load_state(model, payload["model"], source=source)
-    model.freeze_perception()
 
 
 def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, payload: dict | None, *, sample,
@@ -319,8 +316,7 @@ def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, paylo
     tc = config.train
     if payload is not None:
         return bool(payload["extra"].get("perception_frozen"))
-    if init_from is not None:
-        _initialised_from(model, config, init_from)
+    if init_from is not None:  # frozen by _model_to_train with the weights it brought
         return True
     if perception_from is not None:
         load_perception(model, perception_from)
@@ -407,7 +403,7 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
     if sample is None and data is not None:
         config = _with_recorded_scale(config, data, payload, source=str(ckpt_path))
     tc, device, main = config.train, info.device, info.is_main
-    model = _model_to_train(config, info, payload, source=str(ckpt_path))
+    model = _model_to_train(config, info, payload, source=str(ckpt_path), init_from=init_from)
     sample, eval_batches = _open_data(config, info, data, eval_data, sample, eval_batches, eval_sequences)
     if main:
         out.mkdir(parents=True, exist_ok=True)
