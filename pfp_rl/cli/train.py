@@ -100,8 +100,9 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_config(args: argparse.Namespace) -> PFPConfig:
     config = parse_overrides(PFPConfig.preset(args.preset), args.overrides)
-    train = {name: getattr(args, name) for name in ("steps", "batch_size", "lr", "pretrain_steps", "pretrain_lr",
-                                                     "seed", "eval_every", "checkpoint_every", "log_every")
+    train = {name: getattr(args, name) for name in ("steps", "batch_size", "lr", "lr_final", "pretrain_steps",
+                                                     "pretrain_lr", "seed", "eval_every", "checkpoint_every",
+                                                     "log_every")
              if getattr(args, name, None) is not None}
     return config.replace(train=train) if train else config
 
@@ -122,6 +123,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=positive_int, help="optimisation steps (default: the preset's)")
     p.add_argument("--batch-size", type=positive_int, help="sequences per step and rank")
     p.add_argument("--lr", type=positive_float, help="Adam learning rate (default: the preset's; paper 3e-4, cpu 1e-3)")
+    p.add_argument("--lr-final", type=positive_float,
+                   help="decay the rate from --lr to this along a cosine over the steps (default: constant)")
     p.add_argument("--pretrain-steps", type=non_negative_int, help="single-frame perception pre-training steps, then frozen")
     p.add_argument("--pretrain-lr", type=positive_float, help="Adam learning rate of the pre-training (default: --lr)")
     p.add_argument("--seed", type=int)

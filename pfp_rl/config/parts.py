@@ -267,6 +267,13 @@ class DecoderConfig:
     pin_segmentation: bool = False
     """With ``pinned_class``: its logit is the present frame's at every horizon, not warped and not corrected,
     so the warp leaves no trail of the ego on the pixels that sample from inside its footprint."""
+    pin_footprint: bool = False
+    """With ``pinned_class``: on its present pixels (weighted by its present probability) every logit is the present
+    frame's at every horizon: the ego covers the same pixels of the view in every frame, and nothing moves onto them."""
+    warp_depth: bool = True
+    """With ``present_path="warp"``: the present depth moves along the flow with the segmentation; off, it stays
+    in place and only the correction changes it. Our depth label is the free-space range along each bearing
+    from the ego (``pfp_rl.envs.bev.free_space_depth``), a field of the view more than of the ground."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
@@ -278,10 +285,16 @@ class DecoderConfig:
         require(not self.pin_segmentation or self.pinned_class >= 0,
                "decoder.pin_segmentation=True keeps the pinned class's logit in place: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
+        require(not self.pin_footprint or self.pinned_class >= 0,
+               "decoder.pin_footprint=True keeps the pinned class's pixels in place: set decoder.pinned_class too "
+               f"(the ego is class 4), got {self.pinned_class}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,
                "decoder.freeze_odometry=True keeps the odometry map as calibrated: set decoder.odometry=true too.")
+        require(self.warp_depth or self.present_path == "warp",
+                f"decoder.warp_depth=False keeps the warp's depth in place: it needs decoder.present_path='warp', "
+                f"got {self.present_path!r}.")
         for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
@@ -363,6 +376,9 @@ class TrainConfig:
     batch_size: int = 8
     steps: int = 2000
     grad_clip: float = 5.0
+    lr_final: float | None = None
+    """None: Adam at ``lr`` throughout (the paper). Else the rate decays from ``lr`` to ``lr_final`` along a cosine
+    over the ``steps`` (``pfp_rl.training.lr_schedule``); pre-training keeps its own constant ``pretrain_lr``."""
     pretrain_steps: int = 0
     """Single-frame perception pre-training steps before the encoder is frozen (0 = skip)."""
     pretrain_lr: float | None = None
@@ -379,6 +395,9 @@ class TrainConfig:
             require(getattr(self, name) >= 1, f"train.{name} must be >= 1, got {getattr(self, name)}.")
         require(self.grad_clip > 0, f"train.grad_clip must be > 0, got {self.grad_clip}.")
         require(self.pretrain_steps >= 0, f"train.pretrain_steps must be >= 0, got {self.pretrain_steps}.")
+        require(self.lr_final is None or 0 < self.lr_final <= self.lr,
+                f"train.lr_final must be in (0, train.lr = {self.lr}] (a decay), or none for a constant rate; got "
+                f"{self.lr_final}.")
         require(self.pretrain_lr is None or self.pretrain_lr > 0,
                 f"train.pretrain_lr must be None (train.lr) or > 0, got {self.pretrain_lr}.")
 

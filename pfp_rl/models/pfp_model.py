@@ -299,7 +299,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
             present_flow=parts.get("present_flow"), odometry=parts.get("odometry"),
             odometry_frame=data.present_index - dec.odometry_lag, detach_warp=dec.detach_warp,
-            pin_segmentation=dec.pin_segmentation)
+            pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint,
+            warp_depth=dec.warp_depth)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(

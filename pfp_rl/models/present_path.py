@@ -122,6 +122,12 @@ class PresentAnchoredDecoders(nn.Module):
             losses' gradient into it: the flow then learns from the flow labels alone.
         pin_segmentation: the pinned class's logit is the present frame's at every horizon (not warped, not
             corrected), so the warp leaves no trail of it; needs ``pinned_class``.
+        pin_footprint: on the pinned class's present pixels (weighted by its present probability), every logit is
+            the present frame's: the ego covers the same pixels at every horizon, and nothing moves onto them;
+            needs ``pinned_class``.
+        warp_depth: with ``warp``, move the present log-depth along the flow with the logits; False keeps it
+            in place (then only corrected): the depth label is a free-space range along each bearing from
+            the ego (:func:`pfp_rl.envs.bev.free_space_depth`), a field tied to the view, not to the ground.
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
     ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
@@ -138,10 +144,11 @@ class PresentAnchoredDecoders(nn.Module):
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
                  odometry: OdometryFlow | None = None, odometry_frame: int | None = None, detach_warp: bool = False,
-                 pin_segmentation: bool = False) -> None:
+                 pin_segmentation: bool = False, pin_footprint: bool = False, warp_depth: bool = True) -> None:
         super().__init__()
-        if pin_segmentation and pinned_class is None:
-            raise ValueError("pin_segmentation=True keeps the pinned class's logit in place: pass pinned_class too.")
+        for name, on in (("pin_segmentation", pin_segmentation), ("pin_footprint", pin_footprint)):
+            if on and pinned_class is None:
+                raise ValueError(f"{name}=True keeps the pinned class in place: pass pinned_class too.")
         self.odometry_frame = present_index if odometry_frame is None else odometry_frame
         if not 0 <= self.odometry_frame <= present_index:
             raise ValueError(f"odometry_frame must be in [0, present_index = {present_index}] (the controls of an "
@@ -153,7 +160,7 @@ class PresentAnchoredDecoders(nn.Module):
         self._encoder = (encoder,)
         self.present_index, self.present_stage = present_index, present_stage
         self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
-        self.pin_segmentation = pin_segmentation
+        self.pin_segmentation, self.pin_footprint, self.warp_depth = pin_segmentation, pin_footprint, warp_depth
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -229,17 +236,20 @@ class PresentAnchoredDecoders(nn.Module):
         """
         flow = (flow + anchor["observed_flow"]) * anchor["keep"]  # the pinned class neither moves nor flows
         present = anchor["present"]
+        k = present.shape[-3] - 1
         if self.warp:
             moving = flow.detach() if self.detach_warp else flow
             displacement = moving + backward_warp(displacement, moving)
-            present = backward_warp(present, displacement)
-        k = present.shape[-3] - 1
+            moved = backward_warp(present if self.warp_depth else present[..., :k, :, :], displacement)
+            present = moved if self.warp_depth else torch.cat([moved, present[..., k:, :, :]], dim=-3)
         depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
         logits = present[..., :k, :, :] + seg_correction
         if self.pin_segmentation:
             e = self.pinned_class
             logits = torch.cat([logits[..., :e, :, :], anchor["present"][..., e : e + 1, :, :], logits[..., e + 1 :, :, :]],
                                dim=-3)
+        if self.pin_footprint:  # keep = 1 - p(pinned class) of the present frame
+            logits = logits + (1.0 - anchor["keep"]) * (anchor["present"][..., :k, :, :] - logits)
         return logits, depth, flow, displacement
 
     def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor, *,

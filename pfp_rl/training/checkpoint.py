@@ -207,14 +207,21 @@ def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint"
         raise CheckpointError(f"The config stored in {source} is not valid for this pfp_rl: {error}") from error
 
 
+FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", "decoder.warp_depth", "decoder.detach_warp",
+                                           "decoder.pin_segmentation", "decoder.pin_footprint")
+"""What a fine-tuning run (``train(init_from=)``) may set otherwise than its checkpoint: the training part and
+options that change how the weights are used, not which weights there are."""
+
+
 def check_same_config(stored: PFPConfig, expected: PFPConfig, *, source: str = "the checkpoint",
                       ignore: tuple[str, ...] = ("train", "name")) -> None:
-    """Raise a CheckpointError listing the fields where two configs differ (``ignore``d parts aside)."""
+    """Raise a CheckpointError listing the fields where two configs differ, ``ignore``d parts (``"train"``) and
+    fields (``"decoder.warp_depth"``) aside."""
     a, b = stored.to_dict(), expected.to_dict()
     diffs = [
         f"{part}.{field}: checkpoint {a[part][field]!r} vs requested {b[part][field]!r}"
         for part in a if part not in ignore and isinstance(a[part], dict)
-        for field in a[part] if a[part][field] != b[part].get(field)
+        for field in a[part] if a[part][field] != b[part].get(field) and f"{part}.{field}" not in ignore
     ]
     if diffs:
         raise CheckpointError(
@@ -296,15 +303,17 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
 
 
 def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
-                   metres_per_pixel: float | None = None, odometry_controls: str | None = None) -> Path:
+                   metres_per_pixel: float | None = None, odometry_controls: str | None = None,
+                   decoder: dict[str, bool] | None = None) -> Path:
     """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
     for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``.
 
-    Two settings that change no weight can be set on the copy: ``metres_per_pixel`` records the camera scale
+    Settings that change no weight can be set on the copy: ``metres_per_pixel`` records the camera scale
     (``data.metres_per_pixel``) of a run trained before training recorded it (a checkpoint that recorded
-    another one is a CheckpointError), and ``odometry_controls`` (``decoder.odometry_controls``) picks which
+    another one is a CheckpointError), ``odometry_controls`` (``decoder.odometry_controls``) picks which
     frame's controls the odometry reads, e.g. ``"last"`` to deploy a model trained on the next ones as a
-    forecaster that knows only what has been applied.
+    forecaster that knows only what has been applied, and ``decoder`` sets the decoder options of
+    :data:`FINE_TUNING_MAY_CHANGE`, e.g. ``{"pin_footprint": True}``.
     """
     payload = load_checkpoint(source, map_location="cpu")
     model = load_model(source)
@@ -315,8 +324,14 @@ def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
             raise CheckpointError(f"{source} recorded a camera of {recorded} m/px; it cannot be exported as "
                                   f"{metres_per_pixel} m/px.")
         changes["data"] = {"metres_per_pixel": metres_per_pixel}
-    if odometry_controls is not None:
-        changes["decoder"] = {"odometry_controls": odometry_controls}
+    weight_free = [name.split(".", 1)[1] for name in FINE_TUNING_MAY_CHANGE if name.startswith("decoder.")]
+    refused = sorted(set(decoder or {}) - set(weight_free))
+    if refused:
+        raise ValueError(f"export_weights sets only the decoder options that change no weight, {weight_free}; "
+                         f"got {refused}. Train or fine-tune (--init-from) for the others.")
+    if odometry_controls is not None or decoder:
+        changes["decoder"] = {**(decoder or {}), **({} if odometry_controls is None else
+                                                    {"odometry_controls": odometry_controls})}
     if changes:
         model = PFPModel(model.config.replace(**changes), model.parts, model.latent_source).eval()
     extra = {k: v for k, v in payload["extra"].items() if k == "perception_frozen"}

@@ -38,6 +38,7 @@ from pfp_rl.training.calibrate import calibrate_odometry
 from pfp_rl.training.checkpoint import (
     PERCEPTION_CHECKPOINT,
     CheckpointError,
+    FINE_TUNING_MAY_CHANGE,
     check_same_config,
     checkpoint_config,
     load_checkpoint,
@@ -57,6 +58,7 @@ from pfp_rl.training.distributed import (
     gather_digests,
     init_distributed,
 )
+from pfp_rl.training.lr_schedule import cosine_lr, set_lr
 from pfp_rl.training.pretrain import pretrain_perception
 
 __all__ = ["train", "TrainResult", "TrainingDiverged", "LOSS_NAMES", "sample_diversity"]
@@ -300,7 +302,8 @@ def _model_to_train(config: PFPConfig, info: DistInfo, payload: dict | None, *, 
         payload, source, frozen = load_checkpoint(init_from, map_location=info.device), str(init_from), True
     else:
         return model
-    check_same_config(checkpoint_config(payload, source=source), config, source=source)
+    check_same_config(checkpoint_config(payload, source=source), config, source=source,
+                      ignore=FINE_TUNING_MAY_CHANGE if init_from is not None else ("train", "name"))
     load_state(model, payload["model"], source=source)
     if frozen:
         model.freeze_perception()
@@ -445,6 +448,7 @@ def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eva
             stopped = "time_budget"
             break
         _reseed(step_seed(tc.seed, info.rank, step))
+        set_lr(optimizer, cosine_lr(step, steps=tc.steps, lr=tc.lr, lr_final=tc.lr_final))
         losses = _optimise(train_loss, sample().to(device), optimizer, params, grad_clip=tc.grad_clip, info=info,
                            step=step, ckpt_path=ckpt_path)
         step += 1

@@ -85,19 +85,19 @@ def test_present_path_is_causal(path):
 
 
 class _FixedHeads(nn.Module):
-    """Present 'heads' returning given logits and a depth of 1 m, whatever the features."""
+    """Present 'heads' returning given logits and depth (default 1 m), whatever the features."""
 
-    def __init__(self, logits: torch.Tensor) -> None:
+    def __init__(self, logits: torch.Tensor, depth: torch.Tensor | None = None) -> None:
         super().__init__()
         self.logits = logits
+        self.depth = torch.ones(1, *logits.shape[-2:]) if depth is None else depth
 
     def forward(self, features):
         lead = features.shape[:-3]
-        logits = self.logits.expand(*lead, *self.logits.shape)
-        return logits, torch.ones(*lead, 1, *self.logits.shape[-2:])
+        return self.logits.expand(*lead, *self.logits.shape), self.depth.expand(*lead, *self.depth.shape)
 
 
-def _anchored(pinned_class, flow_xy=(1.0, 0.0), pin_segmentation=False):
+def _anchored(pinned_class, flow_xy=(1.0, 0.0), pin_segmentation=False, **options):
     from pfp_rl.models.perception import PerceptionEncoder
 
     """A warp path on 8x8 images: class 1 everywhere, class 2 (the 'ego') at pixel (4, 4), uniform flow."""
@@ -108,8 +108,9 @@ def _anchored(pinned_class, flow_xy=(1.0, 0.0), pin_segmentation=False):
     logits[1] = 10.0
     logits[1, 4, 4], logits[2, 4, 4] = -10.0, 10.0
     encoder = PerceptionEncoder(stage_channels=(4,), out_channels=4, motion=False)
-    return PresentAnchoredDecoders(decoders.eval(), _FixedHeads(logits), encoder, present_index=0,
-                                   warp=True, pinned_class=pinned_class, pin_segmentation=pin_segmentation)
+    depth = torch.arange(1.0, 9.0).expand(1, 8, 8).clone()  # 1 m at column 0 .. 8 m at column 7
+    return PresentAnchoredDecoders(decoders.eval(), _FixedHeads(logits, depth), encoder, present_index=0,
+                                   warp=True, pinned_class=pinned_class, pin_segmentation=pin_segmentation, **options)
 
 
 def test_pinned_class_stays_where_it_is_while_the_scene_moves():
@@ -131,6 +132,35 @@ def test_pinned_class_leaves_no_trail_only_with_pin_segmentation():
     assert (labels[0, :, 4, 4] == 2).all() and (labels == 2).sum() == 3  # the ego's pixel, once per frame
     assert (pinned[0, :, 2] == path.present_heads.logits[2]).all()  # its logit is the present's
     assert (labels[0, :, 4, 5] != 2).all()  # what was under the ego is unknown, but it is not the ego
+
+
+def test_pin_footprint_keeps_every_logit_of_the_pinned_pixels_through_the_correction():
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    paths = {name: _anchored(pinned_class=2, pin_segmentation=True, **options)
+             for name, options in (("logit", {}), ("footprint", {"pin_footprint": True}))}
+    for path in paths.values():  # a correction that votes for class 1 everywhere, the ego's pixel too
+        path.decoders.segmentation.head.bias.data = torch.tensor([0.0, 30.0, 0.0])
+    logit_only = paths["logit"](g, pixels)[0]
+    footprint = paths["footprint"](g, pixels)[0]  # [1, 3, K, 8, 8]
+    assert (logit_only.argmax(-3)[0, :, 4, 4] == 1).all()  # the correction wins over the pinned logit
+    present = paths["footprint"].present_heads.logits
+    torch.testing.assert_close(footprint[0, :, :, 4, 4], present[:, 4, 4].expand(3, 3))  # the present's, exactly
+    assert (footprint.argmax(-3)[0, :, 4, 4] == 2).all() and (footprint.argmax(-3) == 2).sum() == 3
+    torch.testing.assert_close(footprint[0, :, :, 0, 0], logit_only[0, :, :, 0, 0])  # elsewhere unchanged
+    with pytest.raises(ValueError, match="decoder.pinned_class too"):
+        _config("warp", pin_footprint=True)
+
+
+def test_without_warp_depth_the_depth_stays_in_place_while_the_segmentation_moves():
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    moved_logits, moved_depth, *_ = _anchored(pinned_class=None)(g, pixels)
+    kept_logits, kept_depth, *_ = _anchored(pinned_class=None, warp_depth=False)(g, pixels)
+    # one pixel to the right per step: column c of frame 1 reads column c - 2 (the border repeated), c + 1 metres
+    torch.testing.assert_close(moved_depth[0, 1, 0, 4], (torch.arange(8.0) - 2).clamp_min(0) + 1)
+    torch.testing.assert_close(kept_depth[0, :, 0], torch.arange(1.0, 9.0).expand(3, 8, 8))
+    torch.testing.assert_close(kept_logits, moved_logits)  # the segmentation moves as before
+    with pytest.raises(ValueError, match="warp_depth=False keeps the warp's depth in place"):
+        _config("repeat", warp_depth=False)
 
 
 def test_pin_segmentation_needs_a_pinned_class():

@@ -211,3 +211,18 @@ def test_a_model_trained_on_the_next_controls_is_exported_to_read_the_last_ones(
     assert weights_digest(target) == weights_digest(load_model(source))
     with pytest.raises(ValueError, match="Unknown decoder.odometry_controls 'now'"):
         export_weights(source, tmp_path / "bad.pt", odometry_controls="now")
+
+
+def test_weight_free_decoder_options_are_set_on_the_exported_copy_and_no_others(tmp_path):
+    from pfp_rl.training.checkpoint import export_weights
+    from pfp_rl.training.distributed import weights_digest
+
+    cfg = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4})
+    source = save_checkpoint(tmp_path / "run.pt", model=build_model(cfg), step=1)
+    target = load_model(export_weights(source, tmp_path / "shipped.pt",
+                                       decoder={"pin_footprint": True, "warp_depth": False}))
+    assert target.config.decoder.pin_footprint and not target.config.decoder.warp_depth
+    assert target.present_path.pin_footprint and not target.present_path.warp_depth
+    assert weights_digest(target) == weights_digest(load_model(source))
+    with pytest.raises(ValueError, match=r"change no weight.*got \['rigid_flow'\]"):
+        export_weights(source, tmp_path / "bad.pt", decoder={"rigid_flow": True})

@@ -112,6 +112,9 @@ def test_a_fine_tuning_run_starts_from_every_weight_of_the_checkpoint(tmp_path):
     assert not (tmp_path / "tuned" / "logs" / "scalars" / "pretrain").exists()  # no pre-training of its own
     with pytest.raises(CheckpointError, match="another model config"):
         _train(cfg.replace(decoder={"pinned_class": -1}), tmp_path / "other", init_from=first.checkpoint)
+    # how the weights are used may change (FINE_TUNING_MAY_CHANGE), which weights there are may not
+    unwarped = _train(cfg.replace(decoder={"warp_depth": False}), tmp_path / "unwarped", init_from=first.checkpoint)
+    assert not load_model(unwarped.checkpoint).config.decoder.warp_depth
     with pytest.raises(ValueError, match="init_from or perception_from, not both"):
         _train(cfg, tmp_path / "both", init_from=first.checkpoint, perception_from=first.checkpoint)
 
