@@ -33,10 +33,12 @@ PRESET_PARTS: dict[str, dict[str, dict[str, Any]]] = {
         # the ego's rigid motion, and corrected from g; the ego (class 4 of pfp_rl.envs.bev.CLASSES) is pinned.
         # The flow starts from the ego's odometry: the rigid motion its last applied speed and steering give
         # (known at t, not the next frame's control the ego has yet to choose), as calibrated before the first
-        # step; the ego's logit stays the present frame's (no trail behind it).
+        # step; the ego's logit stays the present frame's (no trail behind it), and so do all logits on its
+        # pixels. The depth stays in place (only corrected): our depth label is a free-space range along
+        # bearings from the ego, a field of the view.
         decoder=dict(channels=(16, 16, 8), present_path="warp", pinned_class=EGO_CLASS, present_stage=1,
                      rigid_flow=True, odometry=True, freeze_odometry=True, odometry_controls="last",
-                     pin_segmentation=True),
+                     pin_segmentation=True, pin_footprint=True, warp_depth=False),
         # Control in the units of the expert data (speed 6.3 +- 2.6 m/s, steering std 0.2 rad, measured on
         # the intersection + roundabout training sets), its gradient kept out of the shared trunk.
         control=dict(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16), speed_offset=6.3,

@@ -122,7 +122,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     (out / "demo_summary.json").write_text(json.dumps(summary, indent=2))
     print("\n" + format_markdown(report, per_horizon=False))
     if shipped is not None:
-        print(f"The shipped model ({shipped['checkpoint']}, trained for an hour by the README's recipe) on the same "
+        print(f"The shipped model ({shipped['checkpoint']}, trained by the README's recipe) on the same "
               f"held-out windows, for comparison (also in {out / 'shipped_eval'}):\n")
         print(format_markdown(shipped, per_horizon=False))
     _print_where(summary, times, run_dir, result)

@@ -98,5 +98,7 @@ def test_cpu_preset_is_the_learning_recipe_and_paper_stays_faithful():
     assert paper.decoder.present_path == "none" and not paper.control.detach_dynamics
     assert cpu.decoder.odometry and not paper.decoder.odometry  # the paper's model sees only images
     assert cpu.decoder.pin_segmentation and cpu.decoder.freeze_odometry  # docs/LEARNING.md, the ego's trail
+    assert not cpu.decoder.warp_depth and paper.decoder.warp_depth  # docs/LEARNING.md, depth in place
+    assert cpu.decoder.pin_footprint and not paper.decoder.pin_footprint
     assert (paper.control.speed_offset, paper.control.speed_scale, paper.control.steering_scale) == (0.0, 1.0, 1.0)
     assert paper.loss.gamma_future == 0.6
