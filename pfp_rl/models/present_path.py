@@ -27,7 +27,10 @@ model knows from its own segmentation, so a smeared flow does not carry the ego 
 The warp still carries the ego's logits onto the pixels that sample from inside its footprint, a trail
 behind the car in every frame; ``pin_segmentation`` keeps the pinned class's logit channel as the present
 frame's instead, unwarped and uncorrected, at every horizon (switched on in the previous shipped model
-without retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md).
+without retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md). The corrections
+still reach the ego's pixels through the other classes' logits; ``pin_footprint`` keeps every logit there as
+the present frame's. ``warp_depth=False`` moves only the logits: the depth label is the free-space range
+along each bearing from the ego, a field of the view that the scene scrolling through it hardly changes.
 
 The flow predicted for frame t+i is its flow label's: the displacement that leads to it from frame
 t+i-1 (:func:`pfp_rl.data.sampling.flows_into_frames`), so the flows of frames t+1 .. t+i are the steps
@@ -241,7 +244,7 @@ class PresentAnchoredDecoders(nn.Module):
             moving = flow.detach() if self.detach_warp else flow
             displacement = moving + backward_warp(displacement, moving)
             moved = backward_warp(present if self.warp_depth else present[..., :k, :, :], displacement)
-            present = moved if self.warp_depth else torch.cat([moved, present[..., k:, :, :]], dim=-3)
+            present = torch.cat([moved, present[..., moved.shape[-3]:, :, :]], dim=-3)  # the depth kept, or none
         depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
         logits = present[..., :k, :, :] + seg_correction
         if self.pin_segmentation:
