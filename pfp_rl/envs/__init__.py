@@ -21,6 +21,7 @@ _EXPORTS: dict[str, str] = {
     "make_highway_env": "pfp_rl.envs.highway",
     "frames_from_transitions": "pfp_rl.envs.highway",
     "HighwayBEVEnv": "pfp_rl.envs.highway",
+    "driving_session": "pfp_rl.envs.highway",
     "SCENARIOS": "pfp_rl.envs.scenarios",
     "BEVSpec": "pfp_rl.envs.bev",
     "CLASSES": "pfp_rl.envs.bev",
@@ -29,6 +30,7 @@ _EXPORTS: dict[str, str] = {
     "PFPWorldModelEnv": "pfp_rl.envs.world_model",
     "SceneReward": "pfp_rl.envs.scene_reward",
     "RewardWeights": "pfp_rl.envs.scene_reward",
+    "EgoKinematics": "pfp_rl.envs.ego_kinematics",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -26,9 +26,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 
 from pfp_rl.envs.expert import ACCELERATION_RANGE, MIN_STEERING_SPEED, STEERING_RANGE
+from pfp_rl.envs.highway import driving_session
 
 __all__ = ["EgoKinematics"]
 
@@ -67,9 +68,9 @@ class EgoKinematics:
     def from_env(cls, env: EnvBase) -> EgoKinematics:
         """The kinematics of a highway env made by :func:`~pfp_rl.envs.highway.make_highway_env` (its action
         ranges, frame rate and simulation frequency)."""
-        base = env.base_env if isinstance(env, TransformedEnv) else env
-        session = getattr(base, "session", None)
+        session = driving_session(env)
         if session is None:
+            base = getattr(env, "base_env", env)
             raise TypeError(f"EgoKinematics.from_env needs a highway env from make_highway_env, got {type(base).__name__}.")
         simulation = int(session.env.unwrapped.config["simulation_frequency"])
         return cls(frame_rate=float(session.frame_rate), ticks=simulation // int(session.frame_rate),

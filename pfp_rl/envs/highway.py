@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, TransformedEnv
 
 from pfp_rl import keys
 from pfp_rl.envs.bev import CLASSES, BEVSpec
@@ -181,6 +181,13 @@ class HighwayBEVEnv(EnvBase):
             self._next_seed = int(seed)
 
 
+def driving_session(env: EnvBase) -> DrivingSession | None:
+    """The :class:`~pfp_rl.envs.scenarios.DrivingSession` behind ``env`` (a :func:`make_highway_env` env, bare
+    or in a ``TransformedEnv``), or None for any other env."""
+    base = env.base_env if isinstance(env, TransformedEnv) else env
+    return getattr(base, "session", None)
+
+
 def frames_from_transitions(batch: TensorDictBase) -> TensorDict:
     """A rollout / Collector batch [..., T] of this env -> the stored frame layout [..., T].
 
@@ -198,4 +205,4 @@ def frames_from_transitions(batch: TensorDictBase) -> TensorDict:
     return out
 
 
-__all__ = ["frames_from_transitions", "HighwayBEVEnv", "SCENARIOS", "make_highway_env"]
+__all__ = ["driving_session", "frames_from_transitions", "HighwayBEVEnv", "SCENARIOS", "make_highway_env"]

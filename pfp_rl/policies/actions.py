@@ -28,17 +28,17 @@ from __future__ import annotations
 from typing import Literal
 
 import torch
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 
 from pfp_rl.envs.expert import ACCELERATION_RANGE, STEERING_RANGE
+from pfp_rl.envs.highway import driving_session
 
 AccelerationMode = Literal["p_control", "predicted"]
 
 
 def action_ranges(env: EnvBase) -> dict[str, tuple[float, float] | int]:
     """``acceleration_range``, ``steering_range`` and ``frame_rate`` of a highway env (defaults if unknown)."""
-    base = env.base_env if isinstance(env, TransformedEnv) else env
-    session = getattr(base, "session", None)
+    session = driving_session(env)
     if session is None:
         return {"acceleration_range": ACCELERATION_RANGE, "steering_range": STEERING_RANGE}
     return {**session.action_ranges, "frame_rate": int(session.frame_rate)}

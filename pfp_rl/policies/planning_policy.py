@@ -9,12 +9,13 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from torch import nn
-from torchrl.envs import EnvBase, TransformedEnv
+from torchrl.envs import EnvBase
 from torchrl.modules import CEMPlanner, MPPIPlanner, ValueOperator
 from torchrl.objectives.value import TDLambdaEstimator
 
 from pfp_rl import keys
 from pfp_rl.envs.ego_kinematics import EgoKinematics
+from pfp_rl.envs.highway import driving_session
 from pfp_rl.envs.scene_reward import SceneReward
 from pfp_rl.envs.world_model import PFPWorldModelEnv
 from pfp_rl.models.pfp_model import PFPModel
@@ -109,8 +110,7 @@ class PlanningPolicy(HistoryPolicy):
         """A planner for the highway env ``env``: its view's reward, and with a model whose flow starts from the
         ego's odometry (``decoder.odometry``), the odometry driven by each candidate action under the env's
         kinematics (:meth:`EgoKinematics.from_env`); ``kwargs`` go to the constructor."""
-        base = env.base_env if isinstance(env, TransformedEnv) else env
-        kwargs.setdefault("reward", SceneReward.from_bev_spec(base.session.spec))
+        kwargs.setdefault("reward", SceneReward.from_bev_spec(driving_session(env).spec))
         if model.io.odometry and model.present_path is not None:
             kwargs.setdefault("kinematics", EgoKinematics.from_env(env))
         return cls(model, **kwargs)

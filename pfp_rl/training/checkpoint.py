@@ -207,10 +207,12 @@ def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint"
         raise CheckpointError(f"The config stored in {source} is not valid for this pfp_rl: {error}") from error
 
 
-FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", "decoder.warp_depth", "decoder.detach_warp",
-                                           "decoder.pin_segmentation", "decoder.pin_footprint")
+WEIGHT_FREE_DECODER_OPTIONS: tuple[str, ...] = ("warp_depth", "detach_warp", "pin_segmentation", "pin_footprint")
+"""Decoder options that change how the weights are used, not which weights there are."""
+
+FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", *(f"decoder.{o}" for o in WEIGHT_FREE_DECODER_OPTIONS))
 """What a fine-tuning run (``train(init_from=)``) may set otherwise than its checkpoint: the training part and
-options that change how the weights are used, not which weights there are."""
+the :data:`WEIGHT_FREE_DECODER_OPTIONS`."""
 
 
 def check_same_config(stored: PFPConfig, expected: PFPConfig, *, source: str = "the checkpoint",
@@ -312,8 +314,8 @@ def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
     (``data.metres_per_pixel``) of a run trained before training recorded it (a checkpoint that recorded
     another one is a CheckpointError), ``odometry_controls`` (``decoder.odometry_controls``) picks which
     frame's controls the odometry reads, e.g. ``"last"`` to deploy a model trained on the next ones as a
-    forecaster that knows only what has been applied, and ``decoder`` sets the decoder options of
-    :data:`FINE_TUNING_MAY_CHANGE`, e.g. ``{"pin_footprint": True}``.
+    forecaster that knows only what has been applied, and ``decoder`` sets
+    :data:`WEIGHT_FREE_DECODER_OPTIONS`, e.g. ``{"pin_footprint": True}``.
     """
     payload = load_checkpoint(source, map_location="cpu")
     model = load_model(source)
@@ -324,10 +326,10 @@ def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
             raise CheckpointError(f"{source} recorded a camera of {recorded} m/px; it cannot be exported as "
                                   f"{metres_per_pixel} m/px.")
         changes["data"] = {"metres_per_pixel": metres_per_pixel}
-    weight_free = [name.split(".", 1)[1] for name in FINE_TUNING_MAY_CHANGE if name.startswith("decoder.")]
-    refused = sorted(set(decoder or {}) - set(weight_free))
+    refused = sorted(set(decoder or {}) - set(WEIGHT_FREE_DECODER_OPTIONS))
     if refused:
-        raise ValueError(f"export_weights sets only the decoder options that change no weight, {weight_free}; "
+        raise ValueError(f"export_weights sets only the decoder options that change no weight, "
+                         f"{list(WEIGHT_FREE_DECODER_OPTIONS)}; "
                          f"got {refused}. Train or fine-tune (--init-from) for the others.")
     if odometry_controls is not None or decoder:
         changes["decoder"] = {**(decoder or {}), **({} if odometry_controls is None else

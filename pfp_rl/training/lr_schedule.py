@@ -1,7 +1,8 @@
 """The learning rate along a run: constant (the paper's Adam at 3e-4), or a cosine decay to ``train.lr_final``.
 
 A fine-tuning pass at a tenth of the rate after the run (``--init-from --lr 1e-4``) gained on the tuning
-windows (docs/LEARNING.md); a decay inside the run gets there in one command. The rate is a function of
+windows; a decay inside the run is the one-command form of it (+1.5 points against a constant rate in the
+A/B of docs/LEARNING.md, "One command"; it did not reach the fine-tuned weights). The rate is a function of
 the step alone, so a resumed run continues on the same curve.
 
 Examples:

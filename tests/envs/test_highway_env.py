@@ -7,7 +7,7 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import check_env_specs
 
 from pfp_rl import keys
-from pfp_rl.envs.highway import frames_from_transitions, make_highway_env
+from pfp_rl.envs.highway import driving_session, frames_from_transitions, make_highway_env
 
 
 @pytest.mark.parametrize("expert", [False, True])
@@ -72,3 +72,16 @@ def test_impossible_command_is_recorded_not_raised():
     assert env.issue_command("u_turn") is False
     td = env.rand_step(td)
     assert td["next", "command_refused"].item() and td["next", "command"].item() == 3
+
+
+def test_driving_session_is_found_through_a_transformed_env_and_is_none_elsewhere():
+    from torchrl.envs import InitTracker, TransformedEnv
+
+    from pfp_rl.config import PFPConfig
+    from pfp_rl.envs.world_model import PFPWorldModelEnv
+    from pfp_rl.models import build_model
+
+    env = make_highway_env("intersection", image_size=(16, 16), seed=0)
+    assert driving_session(env) is env.session
+    assert driving_session(TransformedEnv(env, InitTracker())) is env.session
+    assert driving_session(PFPWorldModelEnv(build_model(PFPConfig.preset("debug")))) is None
