@@ -174,3 +174,23 @@ def test_flow_bounds_on_a_tiny_intersection(tiny_intersection, tmp_path):
     cells = [float(c) for c in odometry.strip("|").split("|")[1:]]
     assert len(cells) == PFPConfig.preset("debug").data.future_frames + 1 and all(c >= 0 for c in cells)
     assert cells[0] < 2 * float(repeat.strip("|").split("|")[1])  # the present motion is known at the present
+
+
+def test_present_depth_on_a_tiny_intersection(tiny_intersection, tmp_path, capsys):
+    import importlib.util
+
+    from pfp_rl.training.checkpoint import save_checkpoint
+
+    spec = importlib.util.spec_from_file_location("present_depth", ROOT / "benchmarks" / "present_depth.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    cfg = PFPConfig.preset("debug").replace(data={"image_size": (32, 32)}, decoder={"present_path": "warp"})
+    checkpoint = save_checkpoint(tmp_path / "warp.pt", model=build_model(cfg))
+    assert module.main(["--checkpoint", str(checkpoint), "--data", str(tiny_intersection), "--sequences", "4"]) == 0
+    rows = {line.split("|")[1].strip(): float(line.split("|")[2]) for line in capsys.readouterr().out.splitlines()
+            if line.startswith("| ") and not line.startswith("| present-frame")}
+    assert set(rows) == set(module.ROWS)
+    assert rows["ray cast of the true segmentation"] < 1e-3 < rows["depth head"]  # the cast is the label's
+    with pytest.raises(ValueError, match="has no present path"):
+        module.present_depth_errors(str(save_checkpoint(tmp_path / "plain.pt", model=build_model("debug"))),
+                                    [str(tiny_intersection)], sequences=4)

@@ -222,6 +222,7 @@ class FutureConfig:
 PresentPath = Literal["none", "repeat", "warp"]
 PRESENT_PATHS: tuple[str, ...] = ("none", "repeat", "warp")
 ODOMETRY_CONTROLS: tuple[str, ...] = ("next", "last")
+PRESENT_DEPTHS: tuple[str, ...] = ("head", "rays")
 
 
 @dataclass(frozen=True)
@@ -273,7 +274,15 @@ class DecoderConfig:
     warp_depth: bool = True
     """With ``present_path="warp"``: the present depth moves along the flow with the segmentation; off, it stays
     in place and only the correction changes it. Our depth label is the free-space range along each bearing
-    from the ego (``pfp_rl.envs.bev.free_space_depth``), a field of the view more than of the ground."""
+    from the ego (``pfp_rl.envs.labels.free_space_depth``), a field of the view more than of the ground."""
+    present_depth: str = "head"
+    """With a present path, where the present frame's depth comes from: ``"head"``, the single-frame depth head;
+    ``"rays"``, the depth label's own ray cast run on the present frame's class probabilities (the expected
+    log-range of the first blocking pixel, ``pfp_rl.models.ray_depth``). No weights either way."""
+    learned_flow: bool = True
+    """With ``present_path="warp"``: the future flow adds what the decoders (and ``rigid_flow``) predict from g to
+    the observed flow (``odometry``, ``present_flow``); False keeps the observed flow alone, the weights unused:
+    on scenes unlike the training data the learned flow was measured to hurt (docs/LEARNING.md)."""
 
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
@@ -294,6 +303,14 @@ class DecoderConfig:
                "decoder.freeze_odometry=True keeps the odometry map as calibrated: set decoder.odometry=true too.")
         require(self.warp_depth or self.present_path == "warp",
                 f"decoder.warp_depth=False keeps the warp's depth in place: it needs decoder.present_path='warp', "
+                f"got {self.present_path!r}.")
+        require(self.present_depth in PRESENT_DEPTHS,
+                f"Unknown decoder.present_depth {self.present_depth!r}; expected one of {PRESENT_DEPTHS}.")
+        require(self.present_depth == "head" or self.present_path != "none",
+                f"decoder.present_depth={self.present_depth!r} is the present path's depth: it needs "
+                f"decoder.present_path='repeat' or 'warp', got {self.present_path!r}.")
+        require(self.learned_flow or self.present_path == "warp",
+                f"decoder.learned_flow=False keeps the warp's observed flow alone: it needs decoder.present_path='warp', "
                 f"got {self.present_path!r}.")
         for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
@@ -329,6 +346,10 @@ class ControlConfig:
     detach_dynamics: bool = False
     """Keep the control loss's gradient out of the shared perception and dynamics (the head still learns
     on z_t); False trains them jointly, as the paper does."""
+    speed_input: bool = False
+    """The ego's measured speed at the present frame joins z_t's pooled features before the trunk (normalised
+    by ``speed_offset`` and ``speed_scale``), as in conditional imitation learning (Codevilla et al. 2018);
+    the head then reads ``"speed"``. Off in the paper, whose control head sees only z_t."""
 
     def __post_init__(self) -> None:
         for name in ("speed_scale", "steering_scale"):

@@ -30,8 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from highway_env.road.lane import CircularLane, LineType, SineLane, StraightLane
 
-CLASSES: tuple[str, ...] = ("off_road", "road", "lane_marking", "vehicle", "ego", "obstacle")
-OFF_ROAD, ROAD, LANE_MARKING, VEHICLE, EGO, OBSTACLE = range(len(CLASSES))
+from pfp_rl.envs.labels import (  # noqa: F401  (the classes are this module's public names too)
+    CLASSES, EGO, EGO_ROW, LANE_MARKING, OBSTACLE, OFF_ROAD, ROAD, VEHICLE, ego_offsets, free_space_depth, view_rays,
+)
 
 # Dash pattern of highway-env's own striped lines (road/graphics.py), so pictures look alike.
 _STRIPE_PERIOD = 4.33
@@ -84,7 +85,7 @@ class BEVSpec:
 
     image_size: tuple[int, int] = (64, 64)
     metres_per_pixel: float = 1.0
-    ego_row: float = 0.75
+    ego_row: float = EGO_ROW
     marking_width: float | None = None
 
     def __post_init__(self) -> None:
@@ -114,11 +115,7 @@ class BEVSpec:
 
     def ego_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """Forward and right offsets (metres) of every pixel centre from the ego. Shapes: [H*W] each."""
-        h, w = self.image_size
-        r0, c0 = self.ego_pixel
-        rows, cols = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
-        m = self.metres_per_pixel
-        return ((r0 - rows) * m).ravel(), ((cols - c0) * m).ravel()
+        return ego_offsets(self.image_size, self.metres_per_pixel, self.ego_row)
 
     def world_to_pixel(self, points: np.ndarray, ego_position: np.ndarray, ego_heading: float) -> np.ndarray:
         """World points [N, 2] -> continuous (col, row) pixel coordinates [N, 2] in this ego view."""
@@ -207,14 +204,7 @@ class BEVRasteriser:
         self.forward, self.right = spec.ego_grid()
         h, w = spec.image_size
         self.view_radius = spec.metres_per_pixel * math.hypot(h, w)
-        # Depth bins: one bearing bin per ~1 pixel of arc at the view's border.
-        rng_m = np.hypot(self.forward, self.right)
-        self.range_m = rng_m
-        self.n_bins = max(16, int(2 * math.pi * max(h, w) / 2))
-        bearing = np.arctan2(self.right, self.forward)
-        self.bins = ((bearing + math.pi) / (2 * math.pi) * self.n_bins).astype(np.int64) % self.n_bins
-        self.border = np.zeros(self.n_bins)
-        np.maximum.at(self.border, self.bins, rng_m)
+        self.rays = view_rays(spec.image_size, spec.metres_per_pixel, spec.ego_row)
 
     def world_points(self, ego_position: np.ndarray, ego_heading: float) -> np.ndarray:
         """World coordinates [H*W, 2] of every pixel centre."""
@@ -277,7 +267,7 @@ class BEVRasteriser:
             instance[inside] = uid
             colour[inside] = uid % len(_VEHICLE_RGB)
             seg[inside] = EGO if thing is ego else VEHICLE
-        depth, visible = free_space_depth(seg, self.range_m, self.bins, self.border, self.n_bins)
+        depth, visible = free_space_depth(seg, self.rays)
         return BEVFrame(
             pixels=self._appearance(seg, colour).reshape(h, w, 3).transpose(2, 0, 1).copy(),
             segmentation=seg.reshape(h, w),
@@ -304,27 +294,6 @@ class BEVRasteriser:
         if self.noise_std > 0:
             rgb = rgb + self.rng.normal(0.0, self.noise_std, size=rgb.shape).astype(np.float32)
         return np.clip(rgb, 0, 255).astype(np.uint8)
-
-
-def free_space_depth(
-    seg: np.ndarray, range_m: np.ndarray, bins: np.ndarray, border: np.ndarray, n_bins: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Depth stand-in: free-space range from the ego along each pixel's bearing.
-
-    In a top view every pixel is a point on the ground, so the distance from the ego to the pixel
-    is the same picture in every frame (useless as a label). A camera's depth is the distance to
-    the first surface along a ray; our analogue casts rays from the ego and stops them at the first
-    other vehicle, obstacle or off-road pixel. Each pixel gets the stopping range of its bearing
-    (the view's border if nothing is hit), and is *visible* when it lies on or before that stop:
-    the model must learn where free space ends, the BEV analogue of geometry. Flat pixel arrays.
-
-    Shapes: seg, range_m, bins [N]; border [n_bins] -> depth [N] (metres), visible [N] bool.
-    """
-    blocking = (seg == OFF_ROAD) | (seg == VEHICLE) | (seg == OBSTACLE)
-    hit = border.copy()
-    np.minimum.at(hit, bins[blocking], range_m[blocking])
-    depth = hit[bins]
-    return depth, range_m <= depth + 1e-6
 
 
 def flow_to_next(frame: BEVFrame, next_frame: BEVFrame, spec: BEVSpec) -> tuple[np.ndarray, np.ndarray]:

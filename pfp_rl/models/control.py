@@ -41,15 +41,18 @@ class ControlHead(nn.Module):
         speed_offset, speed_scale, steering_scale: the outputs are ``offset + scale * branch output``
             (speed and acceleration in speed units, steering and its rate in steering units), so the
             network works in the data's normalised units and answers in m/s and rad. Defaults: raw.
+        speed_input: the ego's measured speed, ``(speed - speed_offset) / speed_scale``, is one more input of
+            the trunk (conditional imitation's measurement input); the calls then pass ``speed``.
 
     Shapes:
-        z: [*, C_d, h, w], command: [*] int64 -> [*, 4] (speed, acceleration, steering, steering_rate)
+        z: [*, C_d, h, w], command: [*] int64, speed: [*, 1] m/s (with ``speed_input``) -> [*, 4] (speed,
+        acceleration, steering, steering_rate)
     """
 
     def __init__(
         self, in_channels: int, *, num_commands: int, conv_channels: tuple[int, ...], trunk: tuple[int, ...],
         branch: tuple[int, ...], pool_size: int = 1, speed_offset: float = 0.0, speed_scale: float = 1.0,
-        steering_scale: float = 1.0,
+        steering_scale: float = 1.0, speed_input: bool = False,
     ) -> None:
         super().__init__()
         # Not persistent: the values come from the config, and checkpoints stay as they were.
@@ -62,21 +65,30 @@ class ControlHead(nn.Module):
             convs.append(ConvBnReLU(previous, c, stride=2))
             previous = c
         self.encoder = nn.Sequential(*convs, nn.AdaptiveAvgPool2d(pool_size), nn.Flatten())
-        self.trunk, features = _mlp(previous * pool_size * pool_size, trunk)
+        self.speed_input = speed_input
+        self.trunk, features = _mlp(previous * pool_size * pool_size + int(speed_input), trunk)
         self.num_commands = num_commands
         self.branches = nn.ModuleList()
         for _ in range(num_commands):
             body, width = _mlp(features, branch)
             self.branches.append(nn.Sequential(body, nn.Linear(width, len(CONTROL_OUTPUTS))))
 
-    def forward_all(self, z: torch.Tensor) -> torch.Tensor:
-        """Outputs of every branch: [*, C_d, h, w] -> [*, num_commands, 4]."""
+    def forward_all(self, z: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
+        """Outputs of every branch: [*, C_d, h, w] (and speed [*, 1]) -> [*, num_commands, 4]."""
         flat, lead = flatten_batch(z, 3)
-        shared = self.trunk(self.encoder(flat))
+        features = self.encoder(flat)
+        if self.speed_input:
+            if speed is None or speed.shape != (*lead, 1):
+                raise ValueError(f"This control head reads the ego's speed (control.speed_input=True): pass speed "
+                                 f"[*, 1] in m/s with * = {tuple(lead)}, got "
+                                 f"{None if speed is None else tuple(speed.shape)}.")
+            measured = (speed.reshape(-1, 1).to(features.dtype) - self.output_offset[0]) / self.output_scale[0]
+            features = torch.cat([features, measured], dim=-1)
+        shared = self.trunk(features)
         outputs = torch.stack([b(shared) for b in self.branches], dim=1) * self.output_scale + self.output_offset
         return unflatten_batch(outputs, lead)
 
-    def forward(self, z: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+    def forward(self, z: torch.Tensor, command: torch.Tensor, speed: torch.Tensor | None = None) -> torch.Tensor:
         lead = z.shape[:-3]
         if command.shape != lead:
             raise ValueError(
@@ -87,6 +99,6 @@ class ControlHead(nn.Module):
                 f"command values must be in [0, {self.num_commands}), got values in "
                 f"[{int(command.min())}, {int(command.max())}]; see pfp_rl.envs.expert.COMMANDS."
             )
-        outputs = self.forward_all(z)
+        outputs = self.forward_all(z, speed)
         index = command.long()[..., None, None].expand(*lead, 1, outputs.shape[-1])
         return outputs.gather(-2, index).squeeze(-2)

@@ -27,6 +27,7 @@ from torch import nn
 from pfp_rl import keys
 from pfp_rl.config.parts import TEMPORAL_BLOCK_ABLATIONS, DataConfig
 from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.envs.labels import BLOCKING_CLASSES
 from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
@@ -37,6 +38,7 @@ from pfp_rl.models.layers import Freezable
 from pfp_rl.models.odometry_flow import OdometryFlow
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
+from pfp_rl.models.ray_depth import RayCastDepth
 from pfp_rl.models.rigid_flow import RigidFlowHead
 from pfp_rl.models.stages import (
     LATENT_SOURCES,
@@ -243,14 +245,15 @@ def check_model_input(tensordict: TensorDictBase, config: PFPConfig, *, needs_fu
     """Raise a ValueError that says what to pass when ``tensordict`` cannot feed the model."""
     data = config.data
     required = [keys.PIXELS, keys.COMMAND] + ([keys.ACTION] if config.future.action_conditioning else []) \
-        + ([keys.SPEED, keys.STEERING] if config.decoder.odometry else [])
+        + ([keys.SPEED, keys.STEERING] if config.decoder.odometry else []) \
+        + ([keys.SPEED] if config.control.speed_input and not config.decoder.odometry else [])
     present = set(tensordict.keys(include_nested=True))
     missing = [k for k in required if k not in present]
     if missing:
         raise ValueError(
             f"The model input is missing {missing}; it holds {sorted(map(str, present))}. Pass 'pixels' "
             f"[*, S, 3, H, W], 'command' [*, S] (and 'action' [*, S, 2] when action-conditioned, 'speed' and "
-            f"'steering' [*, S, 1] when decoder.odometry=True)."
+            f"'steering' [*, S, 1] when decoder.odometry=True, 'speed' when control.speed_input=True)."
         )
     pixels = tensordict.get(keys.PIXELS)
     h, w = data.image_size
@@ -300,7 +303,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             present_flow=parts.get("present_flow"), odometry=parts.get("odometry"),
             odometry_frame=data.present_index - dec.odometry_lag, detach_warp=dec.detach_warp,
             pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint,
-            warp_depth=dec.warp_depth)
+            warp_depth=dec.warp_depth, ray_depth=None if dec.present_depth == "head" else RayCastDepth(
+                data.image_size, data.metres_per_pixel or 1.0, BLOCKING_CLASSES), learned_flow=dec.learned_flow)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(
@@ -313,7 +317,7 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
         TensorDictModule(
             PresentControl(parts["control"], present_index=data.present_index,
                            detach_dynamics=config.control.detach_dynamics),
-            in_keys=[keys.DYNAMICS, keys.COMMAND],
+            in_keys=[keys.DYNAMICS, keys.COMMAND] + ([keys.SPEED] if config.control.speed_input else []),
             out_keys=[keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,
                       keys.CONTROL_STEERING_RATE],
         ),
@@ -364,8 +368,8 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
                                    trunk=ctl.trunk, branch=ctl.branch, pool_size=ctl.pool_size,
-                                   speed_offset=ctl.speed_offset,
-                                   speed_scale=ctl.speed_scale, steering_scale=ctl.steering_scale)
+                                   speed_offset=ctl.speed_offset, speed_scale=ctl.speed_scale,
+                                   steering_scale=ctl.steering_scale, speed_input=ctl.speed_input)
     return parts
 
 

@@ -49,6 +49,7 @@ from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.layers import flatten_batch, unflatten_batch
 from pfp_rl.models.odometry_flow import OdometryFlow
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
+from pfp_rl.models.ray_depth import RayCastDepth
 from pfp_rl.models.rigid_flow import RigidFlowHead
 
 __all__ = ["PresentAnchoredDecoders", "backward_warp"]
@@ -130,7 +131,13 @@ class PresentAnchoredDecoders(nn.Module):
             needs ``pinned_class``.
         warp_depth: with ``warp``, move the present log-depth along the flow with the logits; False keeps it
             in place (then only corrected): the depth label is a free-space range along each bearing from
-            the ego (:func:`pfp_rl.envs.bev.free_space_depth`), a field tied to the view, not to the ground.
+            the ego (:func:`pfp_rl.envs.labels.free_space_depth`), a field tied to the view, not to the ground.
+        ray_depth: the present depth as the depth label's ray cast of the present class probabilities
+            (:class:`~pfp_rl.models.ray_depth.RayCastDepth`, ``decoder.present_depth="rays"``) instead of the
+            depth head's; None: the head's.
+        learned_flow: add the flow decoded from g (and the rigid head's) to the observed flow; False moves the
+            present along the observed flow alone (the ego's odometry, the estimator's): for scenes unlike the
+            training data, where the learned flow was measured to hurt (docs/LEARNING.md).
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
     ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
@@ -147,7 +154,8 @@ class PresentAnchoredDecoders(nn.Module):
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
                  odometry: OdometryFlow | None = None, odometry_frame: int | None = None, detach_warp: bool = False,
-                 pin_segmentation: bool = False, pin_footprint: bool = False, warp_depth: bool = True) -> None:
+                 pin_segmentation: bool = False, pin_footprint: bool = False, warp_depth: bool = True,
+                 ray_depth: RayCastDepth | None = None, learned_flow: bool = True) -> None:
         super().__init__()
         for name, on in (("pin_segmentation", pin_segmentation), ("pin_footprint", pin_footprint)):
             if on and pinned_class is None:
@@ -164,6 +172,7 @@ class PresentAnchoredDecoders(nn.Module):
         self.present_index, self.present_stage = present_index, present_stage
         self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
         self.pin_segmentation, self.pin_footprint, self.warp_depth = pin_segmentation, pin_footprint, warp_depth
+        self.ray_depth, self.learned_flow = ray_depth, learned_flow
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -178,7 +187,8 @@ class PresentAnchoredDecoders(nn.Module):
         """The present frame's own prediction: [*, S, 3, H, W] -> (logits [*, K, H, W], log-depth [*, 1, H, W])."""
         frames, lead = flatten_batch(pixels[..., self.present_index, :, :, :], 3)
         logits, depth = self.present_heads(self._encoder[0].encode_frames(frames, stage=self.present_stage))
-        return unflatten_batch(logits, lead), unflatten_batch(depth, lead).log()
+        log_depth = depth.log() if self.ray_depth is None else self.ray_depth(logits.softmax(-3))
+        return unflatten_batch(logits, lead), unflatten_batch(log_depth, lead)
 
     def observed_flow(self, pixels: torch.Tensor) -> torch.Tensor:
         """The flow from frame t-1 to the present frame t, from the pre-trained flow estimator:
@@ -226,6 +236,8 @@ class PresentAnchoredDecoders(nn.Module):
             depth_correction = torch.zeros_like(flow[..., :1, :, :])
         if self.rigid_flow is not None:
             flow = flow + self.rigid_flow(g)
+        if not self.learned_flow:
+            flow = torch.zeros_like(flow)
         return seg_correction, depth_correction, flow
 
     def anchored_step(self, anchor: dict[str, torch.Tensor], seg_correction: torch.Tensor,

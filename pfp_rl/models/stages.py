@@ -54,7 +54,8 @@ class PresentControl(nn.Module):
     perception (``config.control.detach_dynamics``).
 
     Shapes:
-        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*] -> 4 tensors [*, 1]
+        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], and with the head's
+        ``speed_input`` speed [*, S', 1] or [*, 1] (m/s; the present frame's is read) -> 4 tensors [*, 1]
     """
 
     def __init__(self, head: ControlHead, *, present_index: int, detach_dynamics: bool = False) -> None:
@@ -63,12 +64,15 @@ class PresentControl(nn.Module):
         self.present_index = present_index
         self.detach_dynamics = detach_dynamics
 
-    def forward(self, dynamics: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    def forward(self, dynamics: torch.Tensor, command: torch.Tensor,
+                speed: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         lead = dynamics.shape[:-4]
         if command.ndim == len(lead) + 1:  # one command per frame (any number of frames): the present's
             command = command[..., self.present_index]
+        if speed is not None and speed.ndim == len(lead) + 2:  # one speed per frame: the present's
+            speed = speed[..., self.present_index, :]
         z = dynamics[..., self.present_index, :, :, :]
-        out = self.head(z.detach() if self.detach_dynamics else z, command)
+        out = self.head(z.detach() if self.detach_dynamics else z, command, speed)
         return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
 
 

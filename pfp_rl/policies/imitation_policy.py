@@ -48,8 +48,8 @@ class ImitationPolicy(HistoryPolicy):
             rate from a highway env. ``speed_gain`` and ``lookahead`` default to
             :func:`p_control_constants` of the model's control horizon and ``frame_rate``.
 
-    Reads ``"pixels"`` [*, 3, H, W], ``"command"`` [*], ``"is_init"`` and (if present) ``"speed"``
-    [*, 1]; writes ``"action"`` [*, 2] and the ``("control", ...)`` outputs [*, 1].
+    Reads ``"pixels"`` [*, 3, H, W], ``"command"`` [*], ``"is_init"`` and (if present; needed by a head with
+    ``control.speed_input``) ``"speed"`` [*, 1]; writes ``"action"`` [*, 2] and the ``("control", ...)`` outputs [*, 1].
     """
 
     def __init__(self, model: PFPModel, *, mode: AccelerationMode = "p_control", speed_gain: float | None = None,
@@ -80,9 +80,15 @@ class ImitationPolicy(HistoryPolicy):
         if keys.COMMAND not in tensordict.keys():
             raise ValueError("ImitationPolicy needs the high-level 'command' [*] (int64, pfp_rl.envs.expert.COMMANDS).")
         command = tensordict.get(keys.COMMAND).reshape(pixels.shape[:-4]).to(pixels.device)
-        out = self.actor(TensorDict({keys.PIXELS: pixels, keys.COMMAND: command}, batch_size=pixels.shape[:-4]))
-        speed, accel, steer, steer_rate = (out.get(k) for k in self.out_keys[1:])
         current = tensordict.get(keys.SPEED).to(pixels.device) if keys.SPEED in tensordict.keys() else None
+        inputs = {keys.PIXELS: pixels, keys.COMMAND: command}
+        if keys.SPEED in self.actor.in_keys:
+            if current is None:
+                raise ValueError("This policy's control head reads the ego's speed (control.speed_input=True): the "
+                                 "env's observation needs 'speed' [*, 1] (m/s), as make_highway_env's has.")
+            inputs[keys.SPEED] = current.reshape(*pixels.shape[:-4], 1)
+        out = self.actor(TensorDict(inputs, batch_size=pixels.shape[:-4]))
+        speed, accel, steer, steer_rate = (out.get(k) for k in self.out_keys[1:])
         action = controls_to_action(speed, accel, steer, current_speed=current, **self.mapping)
         device = tensordict.get(keys.PIXELS).device  # outputs go back where the env's data lives
         for key, value in zip(self.out_keys, (action, speed, accel, steer, steer_rate)):

@@ -207,7 +207,8 @@ def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint"
         raise CheckpointError(f"The config stored in {source} is not valid for this pfp_rl: {error}") from error
 
 
-WEIGHT_FREE_DECODER_OPTIONS: tuple[str, ...] = ("warp_depth", "detach_warp", "pin_segmentation", "pin_footprint")
+WEIGHT_FREE_DECODER_OPTIONS: tuple[str, ...] = ("warp_depth", "detach_warp", "pin_segmentation", "pin_footprint",
+                                                "present_depth", "learned_flow")
 """Decoder options that change how the weights are used, not which weights there are."""
 
 FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", *(f"decoder.{o}" for o in WEIGHT_FREE_DECODER_OPTIONS))

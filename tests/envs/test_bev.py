@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from pfp_rl.envs.bev import (
-    CLASSES, EGO, LANE_MARKING, ROAD, VEHICLE, BEVRasteriser, BEVSpec, free_space_depth, flow_to_next,
+    CLASSES, EGO, LANE_MARKING, ROAD, VEHICLE, BEVRasteriser, BEVSpec, flow_to_next,
     warp_segmentation,
 )
 from pfp_rl.envs.scenarios import SCENARIOS, DrivingSession, make_gym_env
@@ -118,25 +118,6 @@ def test_flow_invalid_for_vehicle_that_leaves():
     assert not valid[0][frame.instance == others[0]].any()
     assert valid[0][frame.instance == -1].all()
     assert flow.shape == (2, 64, 64) and flow.dtype == np.float32
-
-
-def test_free_space_depth_stops_at_first_vehicle():
-    spec = BEVSpec((32, 32), 1.0, ego_row=0.75)
-    fwd, right = spec.ego_grid()
-    seg = np.full(32 * 32, ROAD)
-    block = (np.abs(right) < 2) & (fwd > 9.5) & (fwd < 12.5)
-    seg[block] = VEHICLE
-    rng_m = np.hypot(fwd, right)
-    n_bins = 100
-    bins = ((np.arctan2(right, fwd) + math.pi) / (2 * math.pi) * n_bins).astype(int) % n_bins
-    border = np.zeros(n_bins)
-    np.maximum.at(border, bins, rng_m)
-    depth, visible = free_space_depth(seg, rng_m, bins, border, n_bins)
-    ahead = (np.abs(np.arctan2(right, fwd)) < math.radians(3)) & (fwd > 2)
-    assert np.allclose(depth[ahead], depth[ahead][0]) and 9.5 < depth[ahead][0] < 10.6
-    assert not visible[ahead & (fwd > 12)].any() and visible[ahead & (fwd < 9)].all()
-    behind = (np.abs(np.arctan2(right, -fwd)) < math.radians(3)) & (fwd < -1)
-    assert visible[behind].all(), "nothing blocks the view backwards"
 
 
 @pytest.mark.parametrize(

@@ -132,6 +132,22 @@ def test_control_head_selects_command_branch():
         head(z, torch.tensor([0, 1]))
 
 
+def test_control_head_speed_input_is_the_normalised_measured_speed():
+    torch.manual_seed(0)
+    head = ControlHead(8, num_commands=2, conv_channels=(8,), trunk=(16,), branch=(8,), speed_offset=10.0,
+                       speed_scale=5.0, speed_input=True).eval()
+    assert head.trunk[0].in_features == 8 + 1
+    z, command = torch.randn(3, 8, 8, 8), torch.tensor([0, 1, 0])
+    slow, fast = head(z, command, torch.full((3, 1), 10.0)), head(z, command, torch.full((3, 1), 30.0))
+    assert not torch.allclose(slow, fast)  # the speed reaches the outputs
+    # speed 10 is 0 after (v - offset) / scale: the same trunk input as the pooled features alone
+    features = head.encoder(z)
+    expected = head.trunk(torch.cat([features, torch.zeros(3, 1)], -1))
+    torch.testing.assert_close(head.trunk(torch.cat([features, (torch.full((3, 1), 10.0) - 10.0) / 5.0], -1)), expected)
+    with pytest.raises(ValueError, match=r"reads the ego's speed \(control.speed_input=True\): pass speed \[\*, 1\]"):
+        head(z, command)
+
+
 def test_control_head_pool_grid_keeps_where_things_are():
     torch.manual_seed(0)
     z = torch.zeros(2, 8, 8, 8)

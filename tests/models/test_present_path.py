@@ -163,6 +163,16 @@ def test_without_warp_depth_the_depth_stays_in_place_while_the_segmentation_move
         _config("repeat", warp_depth=False)
 
 
+def test_without_the_learned_flow_the_present_stays_on_the_observed_flow():
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    logits, depth, flow = _anchored(pinned_class=None, learned_flow=False)(g, pixels)  # decoded flow: 1 px right
+    assert torch.equal(flow, torch.zeros_like(flow))  # no observed flow in this path: nothing moves
+    present = _anchored(pinned_class=None)(g, pixels)[0][:, :1]  # the first frame, moved one pixel
+    assert torch.equal(logits[:, 1:], logits[:, :1].expand(-1, 2, -1, -1, -1)) and not torch.equal(logits[:, :1], present)
+    with pytest.raises(ValueError, match="learned_flow=False keeps the warp's observed flow alone"):
+        _config("repeat", learned_flow=False)
+
+
 def test_pin_segmentation_needs_a_pinned_class():
     with pytest.raises(ValueError, match="decoder.pinned_class too"):
         _config("warp", pin_segmentation=True)

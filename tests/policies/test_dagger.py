@@ -149,6 +149,14 @@ def test_fit_control_head_lowers_the_loss_and_changes_nothing_else(dagger_data, 
     assert all(p.requires_grad for p in model.parts["predictor"].parameters())  # restored, not left frozen
 
 
+def test_a_control_head_with_the_speed_input_learns_from_the_windows_speeds(dagger_data, checkpoint):
+    model = with_new_control_head(load_model(checkpoint), speed_input=True)
+    result = fit_control_head(model, [dagger_data], steps=30, batch_size=4, lr=3e-3, eval_data=[dagger_data],
+                              eval_sequences=8, progress=False)
+    assert result.train_loss_end < result.train_loss_start and result.heldout_loss_after < result.heldout_loss_before
+    assert keys.SPEED in model.control_actor().in_keys
+
+
 @pytest.mark.slow
 def test_cli_collect_dagger_then_imitate(checkpoint, tmp_path, run_cli):
     data = tmp_path / "dagger"

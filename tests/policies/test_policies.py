@@ -121,6 +121,19 @@ def test_imitation_policy_over_a_batch_of_envs(model):
     assert not torch.allclose(out[keys.CONTROL_SPEED][0], out[keys.CONTROL_SPEED][1])  # a branch per command
 
 
+def test_imitation_policy_with_a_speed_input_reads_the_env_speed(model):
+    from pfp_rl.policies.imitation_training import with_new_control_head
+
+    policy = ImitationPolicy(with_new_control_head(model, speed_input=True))
+    td = TensorDict({keys.PIXELS: torch.zeros(2, 3, *SIZE, dtype=torch.uint8), keys.COMMAND: torch.zeros(2, dtype=torch.int64),
+                     "is_init": torch.ones(2, 1, dtype=torch.bool), keys.SPEED: torch.tensor([[5.0], [30.0]])},
+                    batch_size=[2])
+    out = policy(td.clone())
+    assert not torch.allclose(out[keys.CONTROL_SPEED][0], out[keys.CONTROL_SPEED][1])  # same frames, other speeds
+    with pytest.raises(ValueError, match="needs 'speed'"):
+        policy(td.exclude(keys.SPEED))
+
+
 @pytest.mark.parametrize("planner", ["cem", "mppi"])
 def test_planning_policy_drives_the_highway_env(model, planner):
     policy = PlanningPolicy(model, planner=planner, horizon=2, optim_steps=1, num_candidates=6, top_k=2)
