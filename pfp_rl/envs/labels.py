@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["CLASSES", "BLOCKING_CLASSES", "EGO_ROW", "ViewRays", "view_rays", "free_space_depth"]
+__all__ = ["CLASSES", "BLOCKING_CLASSES", "EGO_ROW", "ViewRays", "ego_offsets", "view_rays", "free_space_depth"]
 
 CLASSES: tuple[str, ...] = ("off_road", "road", "lane_marking", "vehicle", "ego", "obstacle")
 OFF_ROAD, ROAD, LANE_MARKING, VEHICLE, EGO, OBSTACLE = range(len(CLASSES))
