@@ -41,16 +41,14 @@ def present_depth_errors(checkpoint: str, data: list[str], *, sequences: int = 6
     if path is None:
         raise ValueError(f"{checkpoint} has no present path (decoder.present_path='none'): it anchors no present depth.")
     cast = RayCastDepth(config.data.image_size, config.data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
+    path.ray_depth = None  # present() then gives the head's depth, whichever present_depth the checkpoint has
     t, errors = path.present_index, {name: [] for name in ROWS}
     for batch in fixed_batches(data, config, sequences=sequences, batch_size=8):
-        frames = batch.get(keys.PIXELS)
-        path.ray_depth = None  # the anchor of decoder.present_depth="head" ...
-        _, head = path.present(frames)
-        path.ray_depth = cast  # ... and of "rays"
-        _, rays = path.present(frames)
+        logits, head = path.present(batch.get(keys.PIXELS))
         truth = torch.nn.functional.one_hot(batch.get(keys.SEGMENTATION)[:, t].clamp_min(0), len(CLASSES))
         depth, valid = batch.get(keys.DEPTH)[:, t].float(), batch.get(keys.DEPTH_VALID)[:, t].bool()
-        for name, pred in zip(ROWS, (head.exp(), rays.exp(), cast(truth.permute(0, 3, 1, 2).float()).exp())):
+        for name, pred in zip(ROWS, (head.exp(), cast(logits.softmax(-3)).exp(),  # what "rays" anchors on
+                                     cast(truth.permute(0, 3, 1, 2).float()).exp())):
             errors[name].append(silog_per_image(pred, depth, valid))
     return {name: float(torch.cat(v).nanmean()) for name, v in errors.items()}
 

@@ -70,9 +70,7 @@ def test_the_model_with_rays_anchors_its_depth_on_the_cast_of_its_present_segmen
     model = build_model(cfg).eval()
     batch = random_batch(cfg, 2, frames=cfg.data.past_frames)
     out = model(batch.clone())
-    heads, encoder = model.parts["present_heads"], model.parts["perception"]
-    pixels = batch.get(keys.PIXELS)[:, cfg.data.present_index]
-    logits, _ = heads(encoder.encode_frames(pixels, stage=cfg.decoder.present_stage))
+    logits, _ = model.present_path.present(batch.get(keys.PIXELS))  # the present heads' logits
     cast = RayCastDepth(cfg.data.image_size, cfg.data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
     n_f = cfg.data.future_frames  # zero-initialised corrections: every future depth is the present's
     torch.testing.assert_close(out.get(keys.PRED_DEPTH), cast(logits.softmax(-3)).exp()[:, None].expand(-1, n_f, -1, -1, -1))
