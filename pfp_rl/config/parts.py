@@ -279,6 +279,11 @@ class DecoderConfig:
     """With a present path, where the present frame's depth comes from: ``"head"``, the single-frame depth head;
     ``"rays"``, the depth label's own ray cast run on the present frame's class probabilities (the expected
     log-range of the first blocking pixel, ``pfp_rl.models.ray_depth``). No weights either way."""
+    depth_cast_weight: float = 0.0
+    """With a present path: the weight w of each future frame's own ray cast in its log-depth,
+    ``w * cast(softmax(logits)) + (1 - w) * (anchored log-depth + correction)``, where the cast is the depth
+    label's (``pfp_rl.models.ray_depth``) run on that frame's predicted class probabilities, so the depth moves
+    with the predicted scene. 0: the anchored depth alone. No weights either way."""
     learned_flow: bool = True
     """With ``present_path="warp"``: the future flow adds what the decoders (and ``rigid_flow``) predict from g to
     the observed flow (``odometry``, ``present_flow``); False keeps the observed flow alone, the weights unused:
@@ -308,6 +313,12 @@ class DecoderConfig:
                 f"Unknown decoder.present_depth {self.present_depth!r}; expected one of {PRESENT_DEPTHS}.")
         require(self.present_depth == "head" or self.present_path != "none",
                 f"decoder.present_depth={self.present_depth!r} is the present path's depth: it needs "
+                f"decoder.present_path='repeat' or 'warp', got {self.present_path!r}.")
+        require(isinstance(self.depth_cast_weight, (int, float)) and not isinstance(self.depth_cast_weight, bool)
+                and 0.0 <= self.depth_cast_weight <= 1.0,
+                f"decoder.depth_cast_weight is a weight in [0, 1] (0: the anchored depth alone), got {self.depth_cast_weight!r}.")
+        require(self.depth_cast_weight == 0.0 or self.present_path != "none",
+                f"decoder.depth_cast_weight={self.depth_cast_weight} mixes the cast into the present path's depth: it needs "
                 f"decoder.present_path='repeat' or 'warp', got {self.present_path!r}.")
         require(self.learned_flow or self.present_path == "warp",
                 f"decoder.learned_flow=False keeps the warp's observed flow alone: it needs decoder.present_path='warp', "

@@ -296,6 +296,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
     decoders, decoder_keys = parts["decoders"], [keys.FUTURE_FEATURES]
     dec = config.decoder
     if dec.present_path != "none":
+        # the depth label's ray cast (no weights), for the present depth and the future frames' cast
+        rays = RayCastDepth(data.image_size, data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
         decoders = PresentAnchoredDecoders(
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
@@ -303,8 +305,9 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             present_flow=parts.get("present_flow"), odometry=parts.get("odometry"),
             odometry_frame=data.present_index - dec.odometry_lag, detach_warp=dec.detach_warp,
             pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint,
-            warp_depth=dec.warp_depth, ray_depth=None if dec.present_depth == "head" else RayCastDepth(
-                data.image_size, data.metres_per_pixel or 1.0, BLOCKING_CLASSES), learned_flow=dec.learned_flow)
+            warp_depth=dec.warp_depth, ray_depth=rays if dec.present_depth == "rays" else None,
+            depth_cast=rays if dec.depth_cast_weight > 0 else None, depth_cast_weight=dec.depth_cast_weight,
+            learned_flow=dec.learned_flow)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
     stages += [
         TensorDictModule(

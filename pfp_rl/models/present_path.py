@@ -135,6 +135,11 @@ class PresentAnchoredDecoders(nn.Module):
         ray_depth: the present depth as the depth label's ray cast of the present class probabilities
             (:class:`~pfp_rl.models.ray_depth.RayCastDepth`, ``decoder.present_depth="rays"``) instead of the
             depth head's; None: the head's.
+        depth_cast: the depth label's ray cast (:class:`~pfp_rl.models.ray_depth.RayCastDepth`) that
+            ``depth_cast_weight`` runs on each future frame's predicted class probabilities, or None.
+        depth_cast_weight: w in each future frame's log-depth ``w * cast + (1 - w) * (anchored + correction)``
+            (``decoder.depth_cast_weight``): the cast moves the depth with the predicted scene, where the
+            anchored depth stays where the present put it; 0 (default): the anchored depth alone.
         learned_flow: add the flow decoded from g (and the rigid head's) to the observed flow; False moves the
             present along the observed flow alone (the ego's odometry, the estimator's): for scenes unlike the
             training data, where the learned flow was measured to hurt (docs/LEARNING.md).
@@ -155,8 +160,14 @@ class PresentAnchoredDecoders(nn.Module):
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
                  odometry: OdometryFlow | None = None, odometry_frame: int | None = None, detach_warp: bool = False,
                  pin_segmentation: bool = False, pin_footprint: bool = False, warp_depth: bool = True,
-                 ray_depth: RayCastDepth | None = None, learned_flow: bool = True) -> None:
+                 ray_depth: RayCastDepth | None = None, depth_cast: RayCastDepth | None = None,
+                 depth_cast_weight: float = 0.0, learned_flow: bool = True) -> None:
         super().__init__()
+        if not 0.0 <= depth_cast_weight <= 1.0:
+            raise ValueError(f"depth_cast_weight is a weight in [0, 1], got {depth_cast_weight}.")
+        if depth_cast_weight > 0 and depth_cast is None:
+            raise ValueError(f"depth_cast_weight={depth_cast_weight} mixes in a ray cast: pass depth_cast "
+                             "(a pfp_rl.models.ray_depth.RayCastDepth of the view) too.")
         for name, on in (("pin_segmentation", pin_segmentation), ("pin_footprint", pin_footprint)):
             if on and pinned_class is None:
                 raise ValueError(f"{name}=True keeps the pinned class in place: pass pinned_class too.")
@@ -173,6 +184,7 @@ class PresentAnchoredDecoders(nn.Module):
         self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
         self.pin_segmentation, self.pin_footprint, self.warp_depth = pin_segmentation, pin_footprint, warp_depth
         self.ray_depth, self.learned_flow = ray_depth, learned_flow
+        self.depth_cast, self.depth_cast_weight = depth_cast, float(depth_cast_weight)
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -241,13 +253,14 @@ class PresentAnchoredDecoders(nn.Module):
         return seg_correction, depth_correction, flow
 
     def anchored_step(self, anchor: dict[str, torch.Tensor], seg_correction: torch.Tensor,
-                      depth_correction: torch.Tensor, flow: torch.Tensor, displacement: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                      depth_correction: torch.Tensor, flow: torch.Tensor, displacement: torch.Tensor, *,
+                      cast: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One future frame: (segmentation logits, depth, flow, displacement from the present).
 
         ``displacement`` [*, 2, H, W] is the previous frame's (zeros before the first): the steps' flows
         compose into one field per horizon and the present is sampled once from it, since repeated
-        bilinear resampling would blur thin lane markings away within a few steps.
+        bilinear resampling would blur thin lane markings away within a few steps. ``cast=False`` leaves
+        ``depth_cast_weight``'s ray cast out (rollouts that do not read depth).
         """
         flow = (flow + anchor["observed_flow"]) * anchor["keep"]  # the pinned class neither moves nor flows
         present = anchor["present"]
@@ -257,7 +270,7 @@ class PresentAnchoredDecoders(nn.Module):
             displacement = moving + backward_warp(displacement, moving)
             moved = backward_warp(present if self.warp_depth else present[..., :k, :, :], displacement)
             present = torch.cat([moved, present[..., moved.shape[-3]:, :, :]], dim=-3)  # the depth kept, or none
-        depth = (present[..., k:, :, :] + depth_correction).exp().clamp_min(self.MIN_DEPTH)
+        log_depth = present[..., k:, :, :] + depth_correction
         logits = present[..., :k, :, :] + seg_correction
         if self.pin_segmentation:
             e = self.pinned_class
@@ -265,13 +278,16 @@ class PresentAnchoredDecoders(nn.Module):
                                dim=-3)
         if self.pin_footprint:  # keep = 1 - p(pinned class) of the present frame
             logits = logits + (1.0 - anchor["keep"]) * (anchor["present"][..., :k, :, :] - logits)
-        return logits, depth, flow, displacement
+        if cast and self.depth_cast_weight > 0:
+            w = self.depth_cast_weight
+            log_depth = w * self.depth_cast(logits.softmax(-3)) + (1.0 - w) * log_depth
+        return logits, log_depth.exp().clamp_min(self.MIN_DEPTH), flow, displacement
 
     def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor, *,
              depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts); ``depth=False``:
         the depth returned is the present's, moved but not corrected (see :meth:`corrections`)."""
-        return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement)
+        return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement, cast=depth)
 
     def forward(self, g: torch.Tensor, pixels: torch.Tensor, speed: torch.Tensor | None = None,
                 steering: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -208,7 +208,7 @@ def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint"
 
 
 WEIGHT_FREE_DECODER_OPTIONS: tuple[str, ...] = ("warp_depth", "detach_warp", "pin_segmentation", "pin_footprint",
-                                                "present_depth", "learned_flow")
+                                                "present_depth", "depth_cast_weight", "learned_flow")
 """Decoder options that change how the weights are used, not which weights there are."""
 
 FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", *(f"decoder.{o}" for o in WEIGHT_FREE_DECODER_OPTIONS))
@@ -307,7 +307,7 @@ def load_perception(model: PFPModel, path: str | os.PathLike) -> None:
 
 def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
                    metres_per_pixel: float | None = None, odometry_controls: str | None = None,
-                   decoder: dict[str, bool] | None = None) -> Path:
+                   decoder: dict[str, Any] | None = None) -> Path:
     """A weights-only copy of a training checkpoint (no optimiser, no RNG states) that loads like it,
     for shipping: ``python -c "from pfp_rl.training.checkpoint import export_weights; export_weights(A, B)"``.
 

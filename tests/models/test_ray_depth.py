@@ -1,4 +1,4 @@
-"""The depth label's ray cast on class probabilities (decoder.present_depth="rays")."""
+"""The depth label's ray cast on class probabilities (decoder.present_depth="rays", decoder.depth_cast_weight)."""
 from __future__ import annotations
 
 import math
@@ -78,3 +78,36 @@ def test_the_model_with_rays_anchors_its_depth_on_the_cast_of_its_present_segmen
         PFPConfig.preset("debug").replace(decoder={"present_path": "none", "present_depth": "rays"})
     with pytest.raises(ValueError, match="Unknown decoder.present_depth 'lidar'"):
         PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "present_depth": "lidar"})
+
+
+def _perturbed(model):
+    """The zero-initialised corrections and flow given weights, so the future frames differ from the present."""
+    with torch.no_grad():
+        for p in model.parts["decoders"].parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return model
+
+
+def test_depth_cast_weight_mixes_each_future_frames_own_cast_into_its_log_depth():
+    torch.manual_seed(0)
+    base = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "warp_depth": False})
+    anchored = _perturbed(build_model(base)).eval()
+    batch = random_batch(base, 2, frames=base.data.past_frames)
+    batch.set(keys.LATENT, torch.randn(2, base.distribution.latent_dim))
+    out = anchored(batch.clone())
+    cast = RayCastDepth(base.data.image_size, base.data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
+    own_cast = cast(out.get(keys.PRED_SEGMENTATION).softmax(-3))  # [B, N_f, 1, H, W], frame by frame
+    assert not torch.allclose(own_cast[:, 0], own_cast[:, -1])  # the predicted scene, hence its cast, moves
+    for weight in (0.5, 1.0):
+        mixed = build_model(base.replace(decoder={"depth_cast_weight": weight})).eval()
+        mixed.load_state_dict(anchored.state_dict())  # no weights of its own: the same state dict loads
+        depth = mixed(batch.clone()).get(keys.PRED_DEPTH)
+        expected = weight * own_cast + (1 - weight) * out.get(keys.PRED_DEPTH).log()
+        torch.testing.assert_close(depth.log(), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_depth_cast_weight_is_refused_outside_zero_to_one_and_without_a_present_path():
+    with pytest.raises(ValueError, match=r"depth_cast_weight is a weight in \[0, 1\].*got 1.5"):
+        PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "depth_cast_weight": 1.5})
+    with pytest.raises(ValueError, match="mixes the cast into the present path's depth"):
+        PFPConfig.preset("debug").replace(decoder={"depth_cast_weight": 0.5})
