@@ -296,8 +296,10 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
     decoders, decoder_keys = parts["decoders"], [keys.FUTURE_FEATURES]
     dec = config.decoder
     if dec.present_path != "none":
-        # the depth label's ray cast (no weights), for the present depth and the future frames' cast
-        rays = RayCastDepth(data.image_size, data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
+        # the depth label's ray cast (no weights), shared by the present depth and the future frames' cast, and
+        # built only when one of them reads it
+        rays = (RayCastDepth(data.image_size, data.metres_per_pixel or 1.0, BLOCKING_CLASSES)
+                if dec.present_depth == "rays" or dec.depth_cast_weight > 0 else None)
         decoders = PresentAnchoredDecoders(
             parts["decoders"], parts["present_heads"], parts["perception"], present_index=data.present_index,
             warp=dec.present_path == "warp", present_stage=dec.present_stage,
