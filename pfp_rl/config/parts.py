@@ -271,6 +271,11 @@ class DecoderConfig:
     pin_footprint: bool = False
     """With ``pinned_class``: on its present pixels (weighted by its present probability) every logit is the present
     frame's at every horizon: the ego covers the same pixels of the view in every frame, and nothing moves onto them."""
+    pin_argmax: bool = False
+    """With ``pinned_class``: the class covers exactly the present frame's argmax pixels of it in every future frame,
+    and no others (every logit there the present's; elsewhere its logit 10 nats below the rest): the soft pins above
+    let the ego grow a halo at late horizons. On the 64 tuning windows, weight-free on the
+    shipped weights: M_perception +10.0% -> +10.9% at the junctions, +3.4% -> +4.8% on the racetrack."""
     warp_depth: bool = True
     """With ``present_path="warp"``: the present depth moves along the flow with the segmentation; off, it stays
     in place and only the correction changes it. Our depth label is the free-space range along each bearing
@@ -301,6 +306,9 @@ class DecoderConfig:
                f"(the ego is class 4), got {self.pinned_class}.")
         require(not self.pin_footprint or self.pinned_class >= 0,
                "decoder.pin_footprint=True keeps the pinned class's pixels in place: set decoder.pinned_class too "
+               f"(the ego is class 4), got {self.pinned_class}.")
+        require(not self.pin_argmax or self.pinned_class >= 0,
+               "decoder.pin_argmax=True gives the pinned class its present pixels: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")

@@ -38,11 +38,12 @@ PRESET_PARTS: dict[str, dict[str, dict[str, Any]]] = {
         # bearings from the ego, a field of the view. Each future frame's log-depth is half that and half the depth
         # label's ray cast of the frame's own predicted segmentation (the depth moves with the predicted scene), and
         # the flow the present moves along is the odometry's alone: the flow decoded from g won at the junctions and
-        # lost on every scenario it was not trained on (docs/LEARNING.md, "Depth cast from the predicted scene").
+        # lost on every scenario it was not trained on (docs/LEARNING.md, "Depth cast from the predicted scene"). The ego
+        # covers exactly the present frame's argmax pixels of it in every future frame (no halo; "The ego's halo").
         decoder=dict(channels=(16, 16, 8), present_path="warp", pinned_class=EGO_CLASS, present_stage=1,
                      rigid_flow=True, odometry=True, freeze_odometry=True, odometry_controls="last",
-                     pin_segmentation=True, pin_footprint=True, warp_depth=False, depth_cast_weight=0.5,
-                     learned_flow=False),
+                     pin_segmentation=True, pin_footprint=True, pin_argmax=True, warp_depth=False,
+                     depth_cast_weight=0.5, learned_flow=False),
         # Control in the units of the expert data (speed 6.3 +- 2.6 m/s, steering std 0.2 rad, measured on
         # the intersection + roundabout training sets), its gradient kept out of the shared trunk.
         control=dict(conv_channels=(32, 16), trunk=(256, 128), branch=(64, 16), speed_offset=6.3,

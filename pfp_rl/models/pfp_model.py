@@ -306,7 +306,7 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             pinned_class=None if dec.pinned_class < 0 else dec.pinned_class, rigid_flow=parts.get("rigid_flow"),
             present_flow=parts.get("present_flow"), odometry=parts.get("odometry"),
             odometry_frame=data.present_index - dec.odometry_lag, detach_warp=dec.detach_warp,
-            pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint,
+            pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint, pin_argmax=dec.pin_argmax,
             warp_depth=dec.warp_depth, ray_depth=rays if dec.present_depth == "rays" else None,
             depth_cast=rays if dec.depth_cast_weight > 0 else None, depth_cast_weight=dec.depth_cast_weight,
             learned_flow=dec.learned_flow)

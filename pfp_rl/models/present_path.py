@@ -29,7 +29,10 @@ behind the car in every frame; ``pin_segmentation`` keeps the pinned class's log
 frame's instead, unwarped and uncorrected, at every horizon (switched on in the previous shipped model
 without retraining, 64 tuning windows: M_perception +4.0% -> +5.8%, docs/LEARNING.md). The corrections
 still reach the ego's pixels through the other classes' logits; ``pin_footprint`` keeps every logit there as
-the present frame's. ``warp_depth=False`` moves only the logits: the depth label is the free-space range
+the present frame's. Still the ego grew by a halo at late horizons (the corrections lower the other classes'
+logits next to it below its pinned one: ego IoU 0.875 at +2 s on the report intersection); ``pin_argmax``
+decides its pixels outright: the present frame's argmax pixels of the class, in every future frame, and no
+others. ``warp_depth=False`` moves only the logits: the depth label is the free-space range
 along each bearing from the ego, a field of the view that the scene scrolling through it hardly changes.
 
 The flow predicted for frame t+i is its flow label's: the displacement that leads to it from frame
@@ -129,6 +132,9 @@ class PresentAnchoredDecoders(nn.Module):
         pin_footprint: on the pinned class's present pixels (weighted by its present probability), every logit is
             the present frame's: the ego covers the same pixels at every horizon, and nothing moves onto them;
             needs ``pinned_class``.
+        pin_argmax: the pinned class covers exactly the present frame's argmax pixels of it in every future frame:
+            there every logit is the present's, and elsewhere the class's logit is :attr:`SUPPRESSION` below the
+            others' maximum. Needs ``pinned_class``.
         warp_depth: with ``warp``, move the present log-depth along the flow with the logits; False keeps it
             in place (then only corrected): the depth label is a free-space range along each bearing from
             the ego (:func:`pfp_rl.envs.labels.free_space_depth`), a field tied to the view, not to the ground.
@@ -152,6 +158,11 @@ class PresentAnchoredDecoders(nn.Module):
         depth [*, N_f, 1, H, W] > 0, flow [*, N_f, 2, H, W] in pixels)
     """
 
+    SUPPRESSION = 10.0
+    """Nats below the other logits' maximum that ``pin_argmax`` puts the pinned class's logit off its present
+    pixels: its probability there stays under 5e-5, and a label pixel of the class that the present frame missed
+    costs at most about 10 nats of cross-entropy, so the pin trains as it predicts."""
+
     MIN_DEPTH = 1e-2
     """Metres; the floor of :class:`~pfp_rl.models.decoders.PositiveDepth` (the depth loss takes the log)."""
 
@@ -159,7 +170,8 @@ class PresentAnchoredDecoders(nn.Module):
                  present_index: int, warp: bool, present_stage: int = -1, pinned_class: int | None = None,
                  rigid_flow: RigidFlowHead | None = None, present_flow: nn.Module | None = None,
                  odometry: OdometryFlow | None = None, odometry_frame: int | None = None, detach_warp: bool = False,
-                 pin_segmentation: bool = False, pin_footprint: bool = False, warp_depth: bool = True,
+                 pin_segmentation: bool = False, pin_footprint: bool = False, pin_argmax: bool = False,
+                 warp_depth: bool = True,
                  ray_depth: RayCastDepth | None = None, depth_cast: RayCastDepth | None = None,
                  depth_cast_weight: float = 0.0, learned_flow: bool = True) -> None:
         super().__init__()
@@ -168,7 +180,8 @@ class PresentAnchoredDecoders(nn.Module):
         if depth_cast_weight > 0 and depth_cast is None:
             raise ValueError(f"depth_cast_weight={depth_cast_weight} mixes in a ray cast: pass depth_cast "
                              "(a pfp_rl.models.ray_depth.RayCastDepth of the view) too.")
-        for name, on in (("pin_segmentation", pin_segmentation), ("pin_footprint", pin_footprint)):
+        for name, on in (("pin_segmentation", pin_segmentation), ("pin_footprint", pin_footprint),
+                         ("pin_argmax", pin_argmax)):
             if on and pinned_class is None:
                 raise ValueError(f"{name}=True keeps the pinned class in place: pass pinned_class too.")
         self.odometry_frame = present_index if odometry_frame is None else odometry_frame
@@ -183,6 +196,7 @@ class PresentAnchoredDecoders(nn.Module):
         self.present_index, self.present_stage = present_index, present_stage
         self.warp, self.pinned_class, self.detach_warp = warp, pinned_class, detach_warp
         self.pin_segmentation, self.pin_footprint, self.warp_depth = pin_segmentation, pin_footprint, warp_depth
+        self.pin_argmax = pin_argmax
         self.ray_depth, self.learned_flow = ray_depth, learned_flow
         self.depth_cast, self.depth_cast_weight = depth_cast, float(depth_cast_weight)
 
@@ -278,10 +292,22 @@ class PresentAnchoredDecoders(nn.Module):
                                dim=-3)
         if self.pin_footprint:  # keep = 1 - p(pinned class) of the present frame
             logits = logits + (1.0 - anchor["keep"]) * (anchor["present"][..., :k, :, :] - logits)
+        if self.pin_argmax:
+            logits = self._argmax_pinned(logits, anchor["present"][..., :k, :, :])
         if cast and self.depth_cast_weight > 0:
             w = self.depth_cast_weight
             log_depth = w * self.depth_cast(logits.softmax(-3)) + (1.0 - w) * log_depth
         return logits, log_depth.exp().clamp_min(self.MIN_DEPTH), flow, displacement
+
+    def _argmax_pinned(self, logits: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """``pin_argmax``: the present logits on the present's argmax pixels of the pinned class, and its logit
+        :attr:`SUPPRESSION` below the others' maximum elsewhere. [*, K, H, W] (both) -> [*, K, H, W]."""
+        e = self.pinned_class
+        footprint = present.argmax(-3, keepdim=True) == e
+        logits = torch.where(footprint, present, logits)
+        others = torch.cat([logits[..., :e, :, :], logits[..., e + 1 :, :, :]], dim=-3).amax(-3, keepdim=True)
+        pinned = torch.where(footprint, logits[..., e : e + 1, :, :], others - self.SUPPRESSION)
+        return torch.cat([logits[..., :e, :, :], pinned, logits[..., e + 1 :, :, :]], dim=-3)
 
     def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor, *,
              depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

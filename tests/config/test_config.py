@@ -100,6 +100,7 @@ def test_cpu_preset_is_the_learning_recipe_and_paper_stays_faithful():
     assert cpu.decoder.pin_segmentation and cpu.decoder.freeze_odometry  # docs/LEARNING.md, the ego's trail
     assert not cpu.decoder.warp_depth and paper.decoder.warp_depth  # docs/LEARNING.md, depth in place
     assert cpu.decoder.pin_footprint and not paper.decoder.pin_footprint
+    assert cpu.decoder.pin_argmax and not paper.decoder.pin_argmax
     assert cpu.decoder.depth_cast_weight == 0.5 and paper.decoder.depth_cast_weight == 0.0  # the cast of the scene
     assert not cpu.decoder.learned_flow and paper.decoder.learned_flow  # docs/LEARNING.md, unseen scenes
     assert (paper.control.speed_offset, paper.control.speed_scale, paper.control.steering_scale) == (0.0, 1.0, 1.0)

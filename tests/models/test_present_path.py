@@ -151,6 +151,27 @@ def test_pin_footprint_keeps_every_logit_of_the_pinned_pixels_through_the_correc
         _config("warp", pin_footprint=True)
 
 
+def test_pin_argmax_gives_the_pinned_class_exactly_its_present_pixels():
+    g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
+    pins = {"pin_segmentation": True, "pin_footprint": True}
+    soft, hard = _anchored(pinned_class=2, **pins), _anchored(pinned_class=2, pin_argmax=True, **pins)
+    for path in (soft, hard):
+        path.present_heads.logits[2, 4, 5] = 5.0  # beside the ego the present is unsure: road 10, ego 5
+        path.decoders.segmentation.head.bias.data = torch.tensor([0.0, -30.0, 0.0])  # the correction votes road down
+    present = hard.present_heads.logits
+    halo = soft.eval()(g, pixels)[0].argmax(-3)  # [1, 3, 8, 8]
+    assert (halo[0, :, 4, 5] == 2).all()  # the soft pins let the ego grow onto the pixel beside it
+    logits = hard.eval()(g, pixels)[0]
+    labels = logits.argmax(-3)
+    assert (labels[0, :, 4, 4] == 2).all() and (labels == 2).sum() == 3  # its present pixel, once per frame
+    torch.testing.assert_close(logits[0, :, :, 4, 4], present[:, 4, 4].expand(3, 3))  # the present's logits there
+    others = torch.cat([logits[0, :, :2], logits[0, :, 3:]], dim=1).amax(1)
+    torch.testing.assert_close(logits[0, :, 2, 4, 5], others[:, 4, 5] - hard.SUPPRESSION)
+    assert torch.equal(hard.train()(g, pixels)[0], logits)  # the same in training
+    with pytest.raises(ValueError, match="pin_argmax=True gives the pinned class"):
+        _config("warp", pin_argmax=True)
+
+
 def test_without_warp_depth_the_depth_stays_in_place_while_the_segmentation_moves():
     g, pixels = torch.zeros(1, 3, 4, 2, 2), torch.zeros(1, 1, 3, 8, 8)
     moved_logits, moved_depth, *_ = _anchored(pinned_class=None)(g, pixels)
