@@ -26,7 +26,8 @@ Model outputs, with batch dims ``[*]`` (time lives in the feature dims):
 ``FEATURES`` [*, S, C, h, w], ``DYNAMICS`` [*, S, Cd, h, w], ``PRESENT_LOC``/``PRESENT_SCALE``
 [*, L], ``FUTURE_LOC``/``FUTURE_SCALE`` [*, L], ``LATENT`` [*, L], ``PRED_SEGMENTATION``
 [*, N_f, K, H, W] (logits), ``PRED_DEPTH`` [*, N_f, 1, H, W], ``PRED_FLOW`` [*, N_f, 2, H, W],
-``CONTROL_*`` [*, 1].
+``CONTROL_*`` [*, 1], and with ``decoder.odometry_controls="predicted"`` ``EGO_SPEED``/``EGO_STEERING``
+[*, N_f, 1].
 """
 from __future__ import annotations
 
@@ -69,6 +70,9 @@ CONTROL_ACCELERATION = (CONTROL, "acceleration")
 CONTROL_STEERING = (CONTROL, "steering")
 CONTROL_STEERING_RATE = (CONTROL, "steering_rate")
 FUTURE_FEATURES = "future_features"  # decoder input at each future step (ConvGRU output), [*, N_f, C, h, w]
+EGO_FORECAST = "ego_forecast"  # decoder.odometry_controls="predicted": the ego's forecast controls
+EGO_SPEED = (EGO_FORECAST, "speed")  # frame t+i's speed, i < N_f, m/s, [*, N_f, 1]
+EGO_STEERING = (EGO_FORECAST, "steering")  # frame t+i's steering, rad, [*, N_f, 1]
 
 # Real env and policies -----------------------------------------------------
 TRANSITION = "transition"  # under "next": what one step of highway-env did (flow to the next frame, controls)
@@ -83,6 +87,8 @@ ANCHOR_KEEP = (ANCHOR, "keep")  # 1 - p(pinned class), [*, 1, H, W]
 ANCHOR_OBSERVED_FLOW = (ANCHOR, "observed_flow")  # flow seen from t-1 to t, [*, 2, H, W]
 ANCHOR_DISPLACEMENT = (ANCHOR, "displacement")  # composed displacement from the present, [*, 2, H, W]
 ANCHOR_SPEED = (ANCHOR, "speed")  # the ego's imagined speed at the frame, m/s, [*, 1] (action-driven odometry)
+ANCHOR_EGO_FLOWS = (ANCHOR, "ego_flows")  # the odometry's flow of each forecast ego frame, [*, N_f, 2, H, W]
+ANCHOR_STEP = (ANCHOR, "step")  # imagined steps so far, int64 [*, 1] (with ANCHOR_EGO_FLOWS)
 PRIOR_ACTION = "prior_action"  # a planner's prior action, [*, 2]: imagined actions are residuals on it
 IMAGINED = "imagined"  # what the scene reward read off an imagined step:
 COLLISION_RISK = (IMAGINED, "collision_risk")  # p(vehicle) on the ego's ring, [*, 1]

@@ -194,3 +194,33 @@ def test_present_depth_on_a_tiny_intersection(tiny_intersection, tmp_path, capsy
     with pytest.raises(ValueError, match="has no present path"):
         module.present_depth_errors(str(save_checkpoint(tmp_path / "plain.pt", model=build_model("debug"))),
                                     [str(tiny_intersection)], sequences=4)
+
+
+def test_ego_motion_bounds_on_a_tiny_intersection(tiny_intersection, tmp_path, capsys):
+    import importlib.util
+    import itertools
+
+    from pfp_rl.data.sources import fixed_batches
+    from pfp_rl.training.calibrate import calibrate_odometry
+    from pfp_rl.training.checkpoint import save_checkpoint
+
+    spec = importlib.util.spec_from_file_location("ego_motion_bounds", ROOT / "benchmarks" / "ego_motion_bounds.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    cfg = PFPConfig.preset("debug").replace(data={"image_size": (32, 32)}, decoder={
+        "present_path": "warp", "pinned_class": 4, "odometry": True, "odometry_controls": "last", "learned_flow": False})
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    batches = itertools.cycle(fixed_batches([str(tiny_intersection)], cfg, sequences=16, batch_size=8))
+    calibrate_odometry(model.parts["odometry"], lambda: next(batches), controls_index=cfg.data.present_index - 1,
+                       batches=2)
+    checkpoint = save_checkpoint(tmp_path / "odometry.pt", model=model)
+    assert module.main(["--checkpoint", str(checkpoint), "--data", str(tiny_intersection), "--sequences", "8"]) == 0
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.split("|")[2:-1]]
+            for line in capsys.readouterr().out.splitlines() if line.startswith("| ") and "moves along" not in line}
+    assert set(rows) == set(module.SOURCES)
+    flow = {source: float(cells[-1]) for source, cells in rows.items()}
+    assert flow["true"] < flow["model"]  # the true future controls move the view as it moved
+    with pytest.raises(ValueError, match="moves no view along an odometry"):
+        module.ego_motion_bounds(str(save_checkpoint(tmp_path / "plain.pt", model=build_model("debug"))),
+                                 [str(tiny_intersection)], sequences=4)

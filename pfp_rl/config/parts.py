@@ -221,7 +221,7 @@ class FutureConfig:
 
 PresentPath = Literal["none", "repeat", "warp"]
 PRESENT_PATHS: tuple[str, ...] = ("none", "repeat", "warp")
-ODOMETRY_CONTROLS: tuple[str, ...] = ("next", "last")
+ODOMETRY_CONTROLS: tuple[str, ...] = ("next", "last", "predicted")
 PRESENT_DEPTHS: tuple[str, ...] = ("head", "rays")
 
 
@@ -261,7 +261,12 @@ class DecoderConfig:
     over the coming frame (t -> t+1, a dataset's frame t): its own decision at t, which a driving stack
     knows once it has decided but an observer does not, so that model is conditioned on the ego's next
     control (on the tuning windows the ``"next"`` model shipped on 2026-12-18 wins +8.4% over Repeat frame
-    with them and +2.0% when it is given the last ones instead; docs/LEARNING.md)."""
+    with them and +2.0% when it is given the last ones instead; docs/LEARNING.md). ``"predicted"``: at each future
+    step those the ego will apply then, forecast from what is known at t (z_t, the command, the last applied
+    controls) by :class:`~pfp_rl.models.ego_motion.EgoControlPredictor`, starting at the last ones and trained on
+    the data's future controls (``loss.lambda_ego_controls``). Trained by the one-hour recipe on the junctions it
+    won 5.3 points there and lost 1.7 on the racetrack, 33 on the highway and 147 on merge, whose speeds it never
+    saw (docs/LEARNING.md, "The ego's own future"): not in the ``cpu`` preset."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
@@ -337,9 +342,9 @@ class DecoderConfig:
 
     @property
     def odometry_lag(self) -> int:
-        """Frames from the present back to the frame whose controls the odometry reads: 0 (``"next"``) or
-        1 (``"last"``)."""
-        return int(self.odometry_controls == "last")
+        """Frames from the present back to the last frame whose applied controls the odometry reads: 0
+        (``"next"``) or 1 (``"last"``, and ``"predicted"``, whose forecast starts from them)."""
+        return int(self.odometry_controls != "next")
 
 
 @dataclass(frozen=True)
@@ -392,6 +397,10 @@ class LossConfig:
     lambda_probabilistic: float = 0.005
     gamma_control: float = 0.7
     lambda_control: float = 1.0
+    lambda_ego_controls: float = 1.0
+    """Weight of the ego-control forecast's own loss (``decoder.odometry_controls="predicted"``; our addition): the
+    squared error of each future frame's speed and steering, in the control config's units, averaged over the
+    N_f frames. No other model has the term."""
     top_k_ratio: float = 0.25
     """Fraction of hardest pixels kept by the top-k cross-entropy (not given by the paper)."""
     flow_huber_delta: float = 1.0

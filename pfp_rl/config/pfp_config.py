@@ -52,9 +52,12 @@ class PFPConfig:
         require(not self.decoder.present_flow or self.data.past_frames >= 2,
                f"decoder.present_flow=True reads frames (t-1, t): it needs data.past_frames >= 2, got "
                f"{self.data.past_frames}.")
-        require(not (self.decoder.odometry and self.decoder.odometry_controls == "last") or self.data.past_frames >= 2,
-                f"decoder.odometry_controls='last' reads frame t-1's speed and steering: it needs data.past_frames "
-                f">= 2, got {self.data.past_frames}.")
+        require(not (self.decoder.odometry and self.decoder.odometry_controls != "next") or self.data.past_frames >= 2,
+                f"decoder.odometry_controls={self.decoder.odometry_controls!r} reads frame t-1's speed and steering: it "
+                f"needs data.past_frames >= 2, got {self.data.past_frames}.")
+        require(self.decoder.odometry_controls != "predicted" or self.decoder.odometry,
+                "decoder.odometry_controls='predicted' forecasts the controls the odometry reads: set "
+                "decoder.odometry=true (with decoder.present_path='warp') too.")
         stages = len(self.perception.stage_channels)
         require(-1 <= self.decoder.present_stage < stages,
                f"decoder.present_stage must be -1 (the semantic output) or a perception stage in [0, {stages - 1}], "

@@ -38,6 +38,32 @@ class AnchoredImaginationStep(nn.Module):
         return (hidden, displacement, *(decoded[o] for o in self.outputs))
 
 
+class ForecastEgoImaginationStep(nn.Module):
+    """One imagined step of a model that forecasts the ego's controls (``decoder.odometry_controls=
+    "predicted"``): step i adds the odometry's flow of the i-th forecast frame to the observed flow (the
+    last forecast frame's beyond N_f), then steps as :class:`AnchoredImaginationStep`.
+
+    Shapes:
+        as :class:`AnchoredImaginationStep`, plus ego_flows [*, N_f, 2, H, W] (the odometry's flow of each forecast
+        frame, computed once at reset) and step [*, 1] (int, the imagined steps so far) -> hidden, the displacement,
+        the next step and the decoded ``outputs``
+    """
+
+    def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, *,
+                 outputs: Sequence[str] = PREDICTIONS) -> None:
+        super().__init__()
+        self.anchored = AnchoredImaginationStep(predictor, decoders, outputs=outputs)
+
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, ego_flows, step, action=None):
+        last = ego_flows.shape[-4] - 1
+        index = step.long().clamp(max=last).reshape(*step.shape[:-1], 1, 1, 1, 1).expand(*ego_flows.shape[:-4], 1,
+                                                                                           *ego_flows.shape[-3:])
+        ego = ego_flows.gather(-4, index).squeeze(-4)
+        hidden, displacement, *decoded = self.anchored(hidden, latent, present, keep, observed_flow + ego, displacement,
+                                                       action)
+        return (hidden, displacement, step + 1, *decoded)
+
+
 class ActionOdometryImaginationStep(nn.Module):
     """One imagined step whose view moves as the action moves the ego: the present path's odometry reads the
     speed and steering the action gives over the frame (:class:`~pfp_rl.envs.ego_kinematics.EgoKinematics`),

@@ -23,6 +23,10 @@ any leading batch dims, as torchrl's planners need (they add a candidate dim and
   not the last observed controls', so the imagined view moves as the candidate action moves the ego, and
   the ego's speed rides along in ``("anchor", "speed")`` [*, 1] (at reset: the context's last ``"speed"``).
   A model that is not action-conditioned then still imagines futures that depend on the action.
+* **the ego's forecast controls** (a model with ``decoder.odometry_controls="predicted"``, without ``kinematics``):
+  reset forecasts the ego's controls over the next N_f frames from the context (its ``"command"``, ``"speed"``
+  and ``"steering"``) and step i moves the view along the i-th (the last one's beyond N_f), as the model's own
+  forecast does; ``("anchor", "ego_flows")`` [*, N_f, 2, H, W] and ``("anchor", "step")`` [*, 1] ride along.
 * **residual actions** (``residual_actions=True``): the context carries a ``"prior_action"`` [*, 2] (a learned
   policy's action at the present, say) and each step's ``"action"`` is a residual on it: the world model
   executes ``clamp(prior + action, -1, 1)`` and the step pays ``sum_i residual_cost_i * action_i^2`` (one weight,
@@ -54,7 +58,13 @@ from torchrl.envs import ModelBasedEnvBase
 from pfp_rl import keys
 from pfp_rl.envs.bev import BEVSpec
 from pfp_rl.envs.ego_kinematics import EgoKinematics
-from pfp_rl.envs.imagination import PREDICTIONS, ActionOdometryImaginationStep, AnchoredImaginationStep, ImaginationStep
+from pfp_rl.envs.imagination import (
+    PREDICTIONS,
+    ActionOdometryImaginationStep,
+    AnchoredImaginationStep,
+    ForecastEgoImaginationStep,
+    ImaginationStep,
+)
 from pfp_rl.envs.scene_reward import SceneReward
 from pfp_rl.models.pfp_model import PFPModel
 
@@ -128,6 +138,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                 ActionOdometryImaginationStep(model.future_predictor, present_path, kinematics, outputs=outputs),
                 in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, keys.ANCHOR_SPEED, keys.ACTION],
                 out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_SPEED, *pred_keys])
+        elif io.ego_forecast:
+            step = TensorDictModule(
+                ForecastEgoImaginationStep(model.future_predictor, present_path, outputs=outputs),
+                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, keys.ANCHOR_EGO_FLOWS, keys.ANCHOR_STEP, *action_in],
+                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_STEP, *pred_keys])
         elif present_path is None:
             step = TensorDictModule(ImaginationStep(model.future_predictor, model.decoders, outputs=outputs),
                                     in_keys=[keys.HIDDEN, keys.LATENT, *action_in], out_keys=[keys.HIDDEN, *pred_keys])
@@ -153,6 +168,8 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         self.reward_module = reward
         self._anchoring = (present_path,)  # a stage of the world model already: not registered twice
         self._encoder = model.latent_encoder()
+        # the model's ego-control stage, when the view moves along its forecast (not registered twice either)
+        self._ego_forecast = (model.ego_control_forecast() if kinematics is None else None,)
         self._predictor = model.future_predictor
         self.set_context(context)
         self._make_specs()
@@ -171,7 +188,9 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             observation[keys.ANCHOR] = Composite({
                 "present": Unbounded((k + 1, h, w)), "keep": Unbounded((1, h, w)),
                 "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w)),
-                **({"speed": Unbounded((1,))} if self.kinematics is not None else {})})
+                **({"speed": Unbounded((1,))} if self.kinematics is not None else {}),
+                **({"ego_flows": Unbounded((io.data.future_frames, 2, h, w)),
+                    "step": Unbounded((1,), dtype=torch.int64)} if self._ego_forecast[0] is not None else {})})
         if self.residual_actions:
             observation[keys.PRIOR_ACTION] = Bounded(-1.0, 1.0, (io.action_dim,))
         if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
@@ -223,6 +242,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                         f"needs {key!r} [*batch, T, 1] = {(*batch, pixels.shape[-4], 1)} beside 'pixels', one value per "
                         f"frame (m/s, rad; the real env's observation has them); got "
                         f"{None if value is None else tuple(value.shape)}.")
+        if self._ego_forecast[0] is not None and keys.COMMAND not in context.keys():
+            raise ValueError("This world model forecasts the ego's controls from its command "
+                             "(decoder.odometry_controls='predicted'): the context needs 'command' [*batch] or "
+                             f"[*batch, T] (the high-level command index) beside 'pixels'; it holds "
+                             f"{sorted(map(str, context.keys(True, True)))}.")
         return pixels
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDict:
@@ -255,7 +279,12 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         if self._anchoring[0] is not None:
             odometry = ([context.get(key)[..., -past:, :].to(self.device) for key in (keys.SPEED, keys.STEERING)]
                         if self.io.odometry else [])
-            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry, with_odometry=self.kinematics is None)
+            forecast = self._ego_forecast[0] is not None
+            anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry,
+                                               with_odometry=self.kinematics is None and not forecast)
+            if forecast:
+                anchor.update(ego_flows=self._ego_flows(td, context, odometry),
+                              step=torch.zeros(*lead, 1, dtype=torch.int64, device=self.device))
             for name, value in anchor.items():
                 out.set((keys.ANCHOR, name), value)
             if self.kinematics is not None:
@@ -264,6 +293,15 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             out.set(keys.PRIOR_ACTION, prior)
         out.update(self.full_done_spec.zero(lead))
         return out
+
+    def _ego_flows(self, td: TensorDictBase, context: TensorDictBase, odometry: list[torch.Tensor]) -> torch.Tensor:
+        """The odometry's flow of each frame of the ego's forecast controls, [*, N_f, 2, H, W]."""
+        command = context.get(keys.COMMAND).to(self.device)
+        if command.ndim > td.batch_dims:  # one per frame: the present's is the last
+            command = command[..., -1]
+        forecast = self._ego_forecast[0](td.clone(recurse=False).update(
+            {keys.COMMAND: command, keys.SPEED: odometry[0], keys.STEERING: odometry[1]}))
+        return self._anchoring[0].ego_flows(forecast.get(keys.EGO_SPEED), forecast.get(keys.EGO_STEERING))
 
     def _checked_prior(self, context: TensorDictBase, lead: torch.Size) -> torch.Tensor:
         a = self.io.action_dim

@@ -158,13 +158,14 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
     td = env.reset()
     if hasattr(actor, "reset"):
         actor.reset()
-    speeds, on_road, times, pixels, odometry, actions, collided = [], [], [], [], [], [], []
+    speeds, on_road, times, pixels, odometry, commands, actions, collided = [], [], [], [], [], [], [], []
     total_reward, collision, done, arrived = 0.0, False, False, False
     steps = 0
     while steps < steps_cap and not done:
         if record:
             pixels.append(td[keys.PIXELS].clone())
             odometry.append(torch.cat([td[keys.SPEED], td[keys.STEERING]]).float())
+            commands.append(td[keys.COMMAND].reshape(()).clone())
         start = time.perf_counter()
         td = actor(td)
         times.append(time.perf_counter() - start)
@@ -192,7 +193,8 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
         completion=float(completion), decision_ms=1000 * float(np.mean(times)) if times else 0.0,
         reward=total_reward,
     )
-    frames = ((torch.stack(pixels), torch.stack(odometry), torch.stack(actions), speeds, on_road, collided)
+    frames = ((torch.stack(pixels), torch.stack(odometry), torch.stack(commands), torch.stack(actions), speeds, on_road,
+               collided)
               if record and pixels else None)
     return result, frames
 
@@ -200,7 +202,7 @@ def _episode(env, actor, *, policy: str, episode: int, steps_cap: int, limit: in
 @torch.no_grad()
 def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, *, steps: int | None = None,
                   reward: SceneReward | None = None, chunk: int = 32,
-                  odometry: torch.Tensor | None = None) -> torch.Tensor:
+                  odometry: torch.Tensor | None = None, commands: torch.Tensor | None = None) -> torch.Tensor:
     """Imagined segmentation from every step of an episode, with the actions then taken.
 
     Step s's context is frames s-T+1..s (the first frame repeated before the start); its future
@@ -208,9 +210,12 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
     A model with ``decoder.odometry`` also reads each frame's ``odometry``: (speed m/s, steering rad) as the
     env observed them at that frame, i.e. applied over the frame before it; the model reads frame i's as a
     dataset stores them, applied from i to i+1, so row i + 1 stands for frame i (the last row for itself).
+    A model that forecasts the ego's controls (``decoder.odometry_controls="predicted"``) also reads each frame's
+    high-level ``commands`` and moves the view along its own forecast, not along the actions.
 
     Shapes:
-        pixels [S, 3, H, W] uint8, actions [S, 2], odometry [S, 2] -> class indices [S, steps, H, W] (steps = N_f)
+        pixels [S, 3, H, W] uint8, actions [S, 2], odometry [S, 2], commands [S] -> class indices [S, steps, H, W]
+        (steps = N_f)
     """
     model = model.eval()
     data = model.io.data
@@ -220,6 +225,10 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
         raise ValueError(f"imagine_along with an odometry model (decoder.odometry=True) needs odometry [S, 2] = "
                          f"{(pixels.shape[0], 2)} (speed, steering per frame); got "
                          f"{None if odometry is None else tuple(odometry.shape)}.")
+    if model.io.ego_forecast and (commands is None or tuple(commands.shape) != (pixels.shape[0],)):
+        raise ValueError(f"imagine_along with a model that forecasts the ego's controls from its command "
+                         f"(decoder.odometry_controls='predicted') needs commands [S] = {(pixels.shape[0],)} (one "
+                         f"command index per frame); got {None if commands is None else tuple(commands.shape)}.")
     world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation",))
     frame_idx = (torch.arange(n)[:, None] + torch.arange(-data.past_frames + 1, 1)[None]).clamp_min(0)
     action_idx = (torch.arange(n)[:, None] + torch.arange(steps)[None]).clamp_max(n - 1)
@@ -230,6 +239,8 @@ def imagine_along(model: PFPModel, pixels: torch.Tensor, actions: torch.Tensor, 
         if model.io.odometry:
             window = odometry[(frame_idx[sl] + 1).clamp_max(n - 1)]  # [chunk, T, 2], in the dataset's layout
             context.update({keys.SPEED: window[..., :1], keys.STEERING: window[..., 1:]})
+        if commands is not None:
+            context.set(keys.COMMAND, commands[sl].long())
         with set_interaction_type(InteractionType.DETERMINISTIC):
             state = world.reset(context)
         planned = actions[action_idx[sl]].to(torch.float32)
@@ -251,16 +262,17 @@ class _Replay:
         return tensordict
 
 
-def _video_views(pixels: torch.Tensor, odometry: torch.Tensor, actions: torch.Tensor, *, model: PFPModel | None,
-                 reward: SceneReward | None, frame_rate: int) -> list[tuple[str, np.ndarray]]:
+def _video_views(pixels: torch.Tensor, odometry: torch.Tensor, commands: torch.Tensor, actions: torch.Tensor, *,
+                 model: PFPModel | None, reward: SceneReward | None, frame_rate: int) -> list[tuple[str, np.ndarray]]:
     """The titled views of a video: the ego's and, with a model, the imagined segmentation 1, N_f / 2, N_f steps ahead.
 
     Shapes:
-        pixels [S, 3, H, W] uint8, odometry [S, 2] (speed, steering), actions [S, 2] -> [(title, [S, H, W, 3] uint8)]
+        pixels [S, 3, H, W] uint8, odometry [S, 2] (speed, steering), commands [S], actions [S, 2]
+        -> [(title, [S, H, W, 3] uint8)]
     """
     views = [("ego view", pixels.permute(0, 2, 3, 1).numpy())]
     if model is not None:
-        seg = imagine_along(model, pixels, actions, reward=reward, odometry=odometry)
+        seg = imagine_along(model, pixels, actions, reward=reward, odometry=odometry, commands=commands)
         n_f, num_classes = seg.shape[1], model.io.data.num_classes
         for i in sorted({max(n_f // 2 - 1, 0), 0, n_f - 1}):
             views.append((f"imagined +{(i + 1) / frame_rate:.1f} s", colour_classes(seg[:, i], num_classes)))
@@ -272,14 +284,14 @@ def _write_video(path: Path, frames, *, model: PFPModel | None, reward: SceneRew
 
     Args:
         frames: ``_episode``'s recording, ``(pixels [S, 3, H, W] uint8, odometry [S, 2] (the observed speed
-            and steering), actions [S, 2], speeds [S] m/s,
+            and steering), commands [S], actions [S, 2], speeds [S] m/s,
             on_road [S] bool, collided [S] bool: a collision at or before the step)``; step s is the
             one taken from frame s, so its status is what that frame's decision led to.
     """
     if frames is None:
         return
-    pixels, odometry, actions, speeds, on_road, collided = frames
-    views = _video_views(pixels, odometry, actions, model=model, reward=reward, frame_rate=frame_rate)
+    pixels, odometry, commands, actions, speeds, on_road, collided = frames
+    views = _video_views(pixels, odometry, commands, actions, model=model, reward=reward, frame_rate=frame_rate)
     num_classes = model.io.data.num_classes if model is not None else len(PALETTE)
     n = len(pixels)
     status = [f"step {s + 1}/{n} · {s / frame_rate:.1f} s · speed {speeds[s]:.1f} m/s · "

@@ -15,6 +15,8 @@ For every held-out sequence the model sees the T past frames and predicts N_f fu
 - **Table 2** (DDM, ↓): ``min_s d(Y, S_s) - E[d(S, S')]`` over N samples, d = 1 - IoU, SILog, EPE.
 - **Table 4** (control): speed and steering MAE balanced by steering bins, for the present frame
   and the control head's linear extrapolation to the next N_c - 1 frames.
+- **The ego's forecast controls** (models with ``decoder.odometry_controls="predicted"``, our addition): the
+  MAE of the speed and steering forecast for each future frame, beside the last applied ones held.
 
 The static and deterministic baselines of the paper are other configs (``dynamics.model="static"``,
 ``distribution.probabilistic=False``): train them and evaluate their checkpoints the same way.
@@ -120,7 +122,9 @@ def evaluate(
         ``flow``, ``m_perception`` (against Repeat frame), ``m_perception_vs_constant_motion`` and their
         ``mean`` over horizons; methods: ``repeat_frame``, ``constant_motion``, ``warp_true_flow`` (an
         oracle), ``sample``, ``mean_latent``, ``best_of_N``), ``diversity`` (DDM per task),
-        ``control`` (balanced MAE per extrapolation step), ``present_entropy``.
+        ``control`` (balanced MAE per extrapolation step), ``present_entropy``, ``ego_forecast`` (per future
+        frame: ``speed`` and ``steering`` MAE of the forecast, ``last_speed``, ``last_steering`` of the last
+        applied controls held; None without the forecast).
     """
     # One pass feeds every table: each batch is sampled once and all methods score the same draws, so the
     # per-batch steps share their tensors and stay in one loop.
@@ -137,7 +141,7 @@ def evaluate(
     baselines = {name: fn for name, fn in BASELINES.items() if name != "constant_motion" or t >= 1}
     methods = {name: _Accumulator() for name in (*baselines, "sample", "mean_latent", best_name)}
     ddm: list[torch.Tensor] = []
-    seg_targets, entropies, controls = [], [], []
+    seg_targets, entropies, controls, ego = [], [], [], []
     sequences = 0
     for batch in batches:
         batch = batch.to(device)
@@ -164,6 +168,8 @@ def evaluate(
         if keys.PRESENT_SCALE in sampled.keys(include_nested=True):
             entropies.append(differential_entropy(sampled.get(keys.PRESENT_SCALE)[0]).cpu())
         controls.append(_controls(sampled, batch, present_index=t, control_horizon=n_c))
+        if keys.EGO_SPEED in sampled.keys(include_nested=True):
+            ego.append(_ego_forecast(sampled, batch, present_index=t, future_frames=n_f))
     if sequences == 0:
         raise ValueError("evaluate() got no batches; pass a non-empty iterable of held-out sequences.")
 
@@ -195,7 +201,26 @@ def evaluate(
         "diversity": diversity,
         "control": control,
         "present_entropy": None if entropy is None else {"mean": float(entropy.mean()), "std": float(entropy.std())},
+        "ego_forecast": _ego_forecast_mae(ego) if ego else None,
     }
+
+
+def _ego_forecast(sampled: TensorDictBase, batch: TensorDictBase, *, present_index: int, future_frames: int
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The first sample's forecast (speed, steering) of frames t .. t + N_f - 1 [B, N_f, 2], the expert's [B, N_f, 2]
+    and the last applied ones, frame t-1's [B, 1, 2], on the CPU."""
+    forecast = torch.cat([sampled.get(keys.EGO_SPEED)[0], sampled.get(keys.EGO_STEERING)[0]], -1).cpu()
+    controls = torch.cat([batch.get(keys.SPEED), batch.get(keys.STEERING)], -1).cpu()
+    return forecast, controls[:, present_index : present_index + future_frames], controls[:, present_index - 1 : present_index]
+
+
+def _ego_forecast_mae(parts: list) -> dict[str, list[float]]:
+    """Per future frame, the MAE of the forecast ego controls and of the last applied ones held (speed m/s,
+    steering rad)."""
+    forecast, true, last = (torch.cat(x) for x in zip(*parts))
+    forecast_error, last_error = (forecast - true).abs().mean(0), (last - true).abs().mean(0)
+    return {"speed": forecast_error[:, 0].tolist(), "steering": forecast_error[:, 1].tolist(),
+            "last_speed": last_error[:, 0].tolist(), "last_steering": last_error[:, 1].tolist()}
 
 
 def _controls(sampled: TensorDictBase, batch: TensorDictBase, *, present_index: int, control_horizon: int
@@ -293,6 +318,8 @@ INPUTS = {
     "next": "Beside the images the model reads the ego's speed and steering over the next frame (t -> t+1): "
             "its own decision at t, so these futures are conditioned on the ego's next control, which "
             "Repeat frame does not know.",
+    "predicted": "Beside the images the model reads the ego's speed and steering applied up to t (known at t) and "
+                 "forecasts those it will apply over the future frames, along which the view moves.",
 }
 """What a report says of the inputs (``decoder.odometry_controls``, None without the odometry)."""
 
@@ -351,6 +378,12 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
             for i, (steer, speed) in enumerate(zip(control["steering"], control["speed"]))]
     lines += ["", "## Table 4: control, MAE balanced by steering bins (↓)", "",
               markdown_table(["Step", "Steering (rad)", "Speed (m/s)"], rows)]
+    ego = report.get("ego_forecast")
+    if ego:
+        rows = [[f"t+{i} ({i / rate:.1f} s)", _fmt(ego["steering"][i]), _fmt(ego["last_steering"][i]),
+                 _fmt(ego["speed"][i]), _fmt(ego["last_speed"][i])] for i in range(len(ego["speed"]))]
+        lines += ["", "## The ego's forecast controls, MAE (↓): the forecast against the last applied ones held", "",
+                  markdown_table(["Frame", "Steering (rad)", "last (rad)", "Speed (m/s)", "last (m/s)"], rows)]
     if per_horizon:
         rows = [[f"{h} ({h / rate:.1f} s)", _method_label(n), *table1_cells(perception[n], j)]
                 for j, h in enumerate(report["horizons"]) for n in report["methods"]]

@@ -32,6 +32,7 @@ from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
 from pfp_rl.models.dynamics import Dynamics
+from pfp_rl.models.ego_motion import EgoControlPredictor
 from pfp_rl.models.flow_estimator import FlowEstimator
 from pfp_rl.models.future import FuturePredictor
 from pfp_rl.models.layers import Freezable
@@ -42,6 +43,7 @@ from pfp_rl.models.ray_depth import RayCastDepth
 from pfp_rl.models.rigid_flow import RigidFlowHead
 from pfp_rl.models.stages import (
     LATENT_SOURCES,
+    EgoControlForecast,
     FutureRollout,
     LatentSampler,
     LatentSource,
@@ -64,6 +66,8 @@ class ModelIO:
         action_dim: the action's size (read only when action-conditioned).
         hidden_shape: ``(layers, C_d, h, w)`` of the future predictor's state for one rollout.
         odometry: whether the decoders read the present ``speed`` and ``steering`` (``decoder.odometry``).
+        ego_forecast: whether the model forecasts the ego's future controls and moves the view along them
+            (``decoder.odometry_controls="predicted"``; it then also reads ``command`` for them).
     """
 
     name: str
@@ -75,6 +79,7 @@ class ModelIO:
     action_dim: int
     hidden_shape: tuple[int, int, int, int]
     odometry: bool = False
+    ego_forecast: bool = False
 
     @classmethod
     def of(cls, config: PFPConfig) -> ModelIO:
@@ -83,7 +88,8 @@ class ModelIO:
                    probabilistic=config.distribution.probabilistic, latent_dim=config.distribution.latent_dim,
                    action_conditioned=config.future.action_conditioning, action_dim=config.future.action_dim,
                    hidden_shape=(config.future.layers, config.dynamics.out_channels, fh, fw),
-                   odometry=config.decoder.odometry)
+                   odometry=config.decoder.odometry,
+                   ego_forecast=config.decoder.odometry and config.decoder.odometry_controls == "predicted")
 
 
 class PFPModel(TensorDictSequential):
@@ -207,6 +213,16 @@ class PFPModel(TensorDictSequential):
         context, futures = self.with_latent_source("present")._stages()
         return TensorDictSequential(*context, futures[0])
 
+    def ego_control_forecast(self) -> TensorDictModule | None:
+        """The stage that forecasts the ego's controls over the future frames (``decoder.odometry_controls=
+        "predicted"``), sharing this model's weights, or None.
+
+        Shapes:
+            ``"dynamics"`` [*, S, C_d, h, w], ``"command"`` [*, S] or [*], ``"speed"``, ``"steering"`` [*, S, 1]
+            -> ``("ego_forecast", "speed" | "steering")`` [*, N_f, 1]
+        """
+        return next((m for m in self.module if keys.EGO_SPEED in getattr(m, "out_keys", ())), None)
+
     @property
     def future_predictor(self) -> FuturePredictor:
         """The ConvGRU future predictor (``"predictor"`` part): state from the present, one step per frame."""
@@ -292,6 +308,10 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             )
         )
     stages.append(LatentSampler(source, latent_dim=config.distribution.latent_dim))
+    if "ego_controls" in parts:  # after the sampler: an imagined rollout's context (latent_encoder) needs no controls
+        stages.append(TensorDictModule(EgoControlForecast(parts["ego_controls"], present_index=data.present_index),
+                                       in_keys=[keys.DYNAMICS, keys.COMMAND, keys.SPEED, keys.STEERING],
+                                       out_keys=[keys.EGO_SPEED, keys.EGO_STEERING]))
     rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])
     decoders, decoder_keys = parts["decoders"], [keys.FUTURE_FEATURES]
     dec = config.decoder
@@ -310,7 +330,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             warp_depth=dec.warp_depth, ray_depth=rays if dec.present_depth == "rays" else None,
             depth_cast=rays if dec.depth_cast_weight > 0 else None, depth_cast_weight=dec.depth_cast_weight,
             learned_flow=dec.learned_flow)
-        decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else [])
+        decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else []) \
+            + ([keys.EGO_SPEED, keys.EGO_STEERING] if "ego_controls" in parts else [])
     stages += [
         TensorDictModule(
             FutureRollout(parts["predictor"], present_index=data.present_index, future_frames=data.future_frames),
@@ -370,6 +391,11 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
             parts["present_flow"] = FlowEstimator()
         if dec.odometry:
             parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size), trainable=not dec.freeze_odometry)
+        if dec.odometry and dec.odometry_controls == "predicted":
+            ctl = config.control
+            parts["ego_controls"] = EgoControlPredictor(
+                c_d, future_frames=data.future_frames, num_commands=data.num_commands,
+                speed_scale=ctl.speed_scale, steering_scale=ctl.steering_scale)
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,
                                    trunk=ctl.trunk, branch=ctl.branch, pool_size=ctl.pool_size,

@@ -315,13 +315,29 @@ class PresentAnchoredDecoders(nn.Module):
         the depth returned is the present's, moved but not corrected (see :meth:`corrections`)."""
         return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement, cast=depth)
 
+    def ego_flows(self, ego_speed: torch.Tensor, ego_steering: torch.Tensor) -> torch.Tensor:
+        """The odometry's flow of each forecast frame's controls (``decoder.odometry_controls="predicted"``):
+        speed, steering [*, N_f, 1] -> flow [*, N_f, 2, H, W]."""
+        if self.odometry is None:
+            raise ValueError("Forecast ego controls move the view through the odometry: this present path has none "
+                             "(decoder.odometry=False).")
+        return self.odometry(ego_speed.to(self.odometry.motion.weight.dtype),
+                             ego_steering.to(self.odometry.motion.weight.dtype))
+
     def forward(self, g: torch.Tensor, pixels: torch.Tensor, speed: torch.Tensor | None = None,
-                steering: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        anchor = self.anchor(pixels, speed, steering)
+                steering: torch.Tensor | None = None, ego_speed: torch.Tensor | None = None,
+                ego_steering: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Future frames from g [*, N_f, C_d, h, w] and the context (see :meth:`anchor`); with the forecast ego
+        controls ``ego_speed``, ``ego_steering`` [*, N_f, 1], step i's odometry reads frame t+i's forecast instead
+        of the observed frame's."""
+        forecast = ego_speed is not None
+        anchor = self.anchor(pixels, speed, steering, with_odometry=not forecast)
+        ego = self.ego_flows(ego_speed, ego_steering) if forecast else None
         corrections = self.corrections(g)  # all N_f frames in one decoder call
         displacement = torch.zeros_like(anchor["observed_flow"])
         outputs = []
         for i in range(g.shape[-4]):
-            *frame, displacement = self.anchored_step(anchor, *(c[..., i, :, :, :] for c in corrections), displacement)
+            step_anchor = anchor if ego is None else dict(anchor, observed_flow=anchor["observed_flow"] + ego[..., i, :, :, :])
+            *frame, displacement = self.anchored_step(step_anchor, *(c[..., i, :, :, :] for c in corrections), displacement)
             outputs.append(frame)
         return tuple(torch.stack(frames, dim=-4) for frames in zip(*outputs))

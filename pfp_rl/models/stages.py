@@ -1,5 +1,6 @@
 """The TensorDict stages that :class:`~pfp_rl.models.PFPModel` wraps around its parts: the future rollout
-from the present state, the control head on the present frame, an optional stage, and the latent sampler.
+from the present state, the control head on the present frame, the ego's control forecast, an optional stage,
+and the latent sampler.
 """
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from torchrl.modules import IndependentNormal
 
 from pfp_rl import keys
 from pfp_rl.models.control import ControlHead
+from pfp_rl.models.ego_motion import EgoControlPredictor
 from pfp_rl.models.future import FuturePredictor
 
 LatentSource = Literal["future", "present", "none"]
@@ -76,6 +78,28 @@ class PresentControl(nn.Module):
         return tuple(out[..., i : i + 1] for i in range(out.shape[-1]))
 
 
+class EgoControlForecast(nn.Module):
+    """The ego's controls over the next N_f frames (:class:`~pfp_rl.models.ego_motion.EgoControlPredictor`) from
+    z_t, without a gradient path back into the dynamics, the present frame's command and the controls applied
+    over the last frame (a dataset's frame t-1).
+
+    Shapes:
+        dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], speed and steering
+        [*, S'', 1] (S'' >= present_index) -> speed, steering [*, N_f, 1]
+    """
+
+    def __init__(self, predictor: EgoControlPredictor, *, present_index: int) -> None:
+        super().__init__()
+        self.predictor, self.present_index = predictor, present_index
+
+    def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
+                steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead, p = dynamics.shape[:-4], self.present_index
+        if command.ndim == len(lead) + 1:
+            command = command[..., p]
+        return self.predictor(dynamics[..., p, :, :, :].detach(), command, speed[..., p - 1, :], steering[..., p - 1, :])
+
+
 class OptionalStage(TensorDictModuleBase):
     """Runs the wrapped module only when ``active``: views of one model share the weights."""
 
@@ -131,4 +155,4 @@ class LatentSampler(TensorDictModuleBase):
         return self.sampler(tensordict)
 
 
-__all__ = ["LATENT_SOURCES", "FutureRollout", "LatentSampler", "LatentSource", "OptionalStage", "PresentControl"]
+__all__ = ["LATENT_SOURCES", "EgoControlForecast", "FutureRollout", "LatentSampler", "LatentSource", "OptionalStage", "PresentControl"]

@@ -45,6 +45,7 @@ from pfp_rl.objectives.batch_checks import (
 from pfp_rl.objectives.terms import (
     diagonal_gaussian_kl,
     discounted_sum,
+    ego_control_loss,
     huber_flow_loss,
     scale_invariant_depth_loss,
     top_k_cross_entropy,
@@ -68,6 +69,9 @@ class PFPLoss(LossModule):
     - ``loss_flow`` = lambda_fp * lambda_f * sum_i gamma_f^(i-1) Huber flow loss(i)
     - ``loss_kl`` = lambda_p * KL(F || P); 0 for a deterministic model (no distribution outputs)
     - ``loss_control`` = lambda_c * L_c (:func:`pfp_rl.objectives.terms.control_loss`)
+    - ``loss_ego_controls`` = lambda_ego * :func:`pfp_rl.objectives.terms.ego_control_loss` of the forecast ego
+      controls against the expert's at frames ``T - 1 .. T - 2 + N_f``; only for a model that forecasts them
+      (``decoder.odometry_controls="predicted"``, our addition)
 
     Args:
         model: the network as a TensorDict module with a ``with_latent_source(source)`` method
@@ -78,6 +82,7 @@ class PFPLoss(LossModule):
         gamma_future, lambda_segmentation, lambda_depth, lambda_flow, lambda_future_prediction,
         lambda_probabilistic, gamma_control, lambda_control: the paper's gamma_f, lambda_s,
             lambda_d, lambda_f, lambda_fp, lambda_p, gamma_c, lambda_c (defaults are the paper's).
+        lambda_ego_controls: weight of the forecast ego controls' loss (not in the paper).
         top_k_ratio: fraction of hardest pixels kept by the top-k cross-entropy (not in the paper).
         flow_huber_delta: Huber threshold of the flow loss, in pixels (not in the paper).
         control_speed_scale, control_steering_scale: units of the control errors (m/s, rad); 1 is the
@@ -87,7 +92,8 @@ class PFPLoss(LossModule):
         input batch ``[*]``: ``"pixels"`` [*, S, 3, H, W], ``("labels", "segmentation")`` [*, S, H, W],
         ``("labels", "depth"|"depth_valid")`` [*, S, 1, H, W], ``("labels", "flow")`` [*, S, 2, H, W],
         ``("labels", "flow_valid")`` [*, S, 1, H, W], ``"speed"``, ``"steering"`` [*, S, 1],
-        ``"command"`` [*, S], with S >= T + N_f -> TensorDict of five scalars, batch ``[]``.
+        ``"command"`` [*, S], with S >= T + N_f -> TensorDict of five scalars (six with the ego forecast),
+        batch ``[]``.
     """
 
     @dataclass
@@ -115,6 +121,8 @@ class PFPLoss(LossModule):
         control_acceleration: NestedKey = keys.CONTROL_ACCELERATION
         control_steering: NestedKey = keys.CONTROL_STEERING
         control_steering_rate: NestedKey = keys.CONTROL_STEERING_RATE
+        ego_speed: NestedKey = keys.EGO_SPEED
+        ego_steering: NestedKey = keys.EGO_STEERING
         present_loc: NestedKey = keys.PRESENT_LOC
         present_scale: NestedKey = keys.PRESENT_SCALE
         future_loc: NestedKey = keys.FUTURE_LOC
@@ -141,6 +149,7 @@ class PFPLoss(LossModule):
         lambda_probabilistic: float = 0.005,
         gamma_control: float = 0.7,
         lambda_control: float = 1.0,
+        lambda_ego_controls: float = 1.0,
         top_k_ratio: float = 0.25,
         flow_huber_delta: float = 1.0,
         control_speed_scale: float = 1.0,
@@ -160,7 +169,8 @@ class PFPLoss(LossModule):
             fractions=dict(gamma_future=gamma_future, gamma_control=gamma_control, top_k_ratio=top_k_ratio),
             weights=dict(lambda_segmentation=lambda_segmentation, lambda_depth=lambda_depth, lambda_flow=lambda_flow,
                          lambda_future_prediction=lambda_future_prediction,
-                         lambda_probabilistic=lambda_probabilistic, lambda_control=lambda_control),
+                         lambda_probabilistic=lambda_probabilistic, lambda_control=lambda_control,
+                         lambda_ego_controls=lambda_ego_controls),
         )
         require(flow_huber_delta > 0, f"flow_huber_delta must be > 0, got {flow_huber_delta}.")
         check_scales(control_speed_scale=control_speed_scale, control_steering_scale=control_steering_scale)
@@ -171,6 +181,7 @@ class PFPLoss(LossModule):
         self.lambda_segmentation, self.lambda_depth, self.lambda_flow = lambda_segmentation, lambda_depth, lambda_flow
         self.lambda_future_prediction = lambda_future_prediction
         self.lambda_probabilistic, self.lambda_control = lambda_probabilistic, lambda_control
+        self.lambda_ego_controls = lambda_ego_controls
         self.top_k_ratio, self.flow_huber_delta = top_k_ratio, flow_huber_delta
 
     @classmethod
@@ -234,7 +245,7 @@ class PFPLoss(LossModule):
             return discounted_sum(per_image_loss.reshape(steps), self.gamma_future).mean()
 
         fp = self.lambda_future_prediction
-        return TensorDict(
+        losses = TensorDict(
             loss_segmentation=fp * self.lambda_segmentation * horizon(seg),
             loss_depth=fp * self.lambda_depth * horizon(dep),
             loss_flow=fp * self.lambda_flow * horizon(flo),
@@ -244,6 +255,22 @@ class PFPLoss(LossModule):
                 speed_scale=self.control_speed_scale, steering_scale=self.control_steering_scale),
             batch_size=[],
         )
+        if tk.ego_speed in td.keys(include_nested=True):
+            losses.set("loss_ego_controls", self.lambda_ego_controls * self._ego_controls(tensordict, td))
+        return losses
+
+    def _ego_controls(self, batch: TensorDictBase, td: TensorDictBase) -> Tensor:
+        """Batch mean of :func:`ego_control_loss` against the expert's controls of frames T - 1 .. T - 2 + N_f."""
+        tk, n_f = self.tensor_keys, self.future_frames
+        window = dict(start=self.past_frames - 1, length=n_f, step_ndim=1)
+        target = [time_window(batch, getattr(tk, name), name, **window) for name in ("speed", "steering")]
+        forecast = []
+        for name in ("ego_speed", "ego_steering"):
+            value = entry(td, getattr(tk, name), name, written_by="The model's output")
+            check_output(value, getattr(tk, name), (*td.batch_size, n_f, 1))
+            forecast.append(value)
+        return ego_control_loss(*forecast, *target, speed_scale=self.control_speed_scale,
+                                steering_scale=self.control_steering_scale).mean()
 
     def _kl(self, td: TensorDictBase, *, like: Tensor) -> Tensor:
         """Batch mean of KL(F || P), or 0 when the model wrote neither distribution (deterministic)."""

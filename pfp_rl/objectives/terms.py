@@ -145,6 +145,24 @@ def control_loss(
     return discounted_sum(squared.squeeze(-1), gamma)
 
 
+def ego_control_loss(speed_hat: Tensor, steer_hat: Tensor, speed_target: Tensor, steer_target: Tensor, *,
+                     speed_scale: float = 1.0, steering_scale: float = 1.0) -> Tensor:
+    """The forecast ego controls' loss (``decoder.odometry_controls="predicted"``, our addition): the squared
+    error of each future frame's speed and steering in the control units, averaged over the N_f frames,
+    ``mean_i [(v_{t+i} - v_hat_i)^2 / s_v^2 + (theta_{t+i} - theta_hat_i)^2 / s_theta^2]``.
+
+    Shapes:
+        speed_hat, steer_hat, speed_target, steer_target [*, N_f, 1] -> [*]
+
+    Examples:
+        >>> ego_control_loss(torch.tensor([[[1.0], [2.0]]]), torch.zeros(1, 2, 1), torch.tensor([[[2.0], [2.0]]]),
+        ...                  torch.tensor([[[0.0], [0.2]]]), speed_scale=2.0, steering_scale=0.2)
+        tensor([0.6250])
+    """
+    squared = ((speed_target - speed_hat) / speed_scale).square() + ((steer_target - steer_hat) / steering_scale).square()
+    return squared.squeeze(-1).mean(-1)
+
+
 def diagonal_gaussian_kl(loc_q: Tensor, scale_q: Tensor, loc_p: Tensor, scale_p: Tensor) -> Tensor:
     """``KL(Q || P)`` of two diagonal Gaussians, summed over the latent dim.
 

@@ -332,6 +332,11 @@ def export_weights(source: str | os.PathLike, target: str | os.PathLike, *,
         raise ValueError(f"export_weights sets only the decoder options that change no weight, "
                          f"{list(WEIGHT_FREE_DECODER_OPTIONS)}; "
                          f"got {refused}. Train or fine-tune (--init-from) for the others.")
+    if odometry_controls is not None and "predicted" in (odometry_controls, model.config.decoder.odometry_controls) \
+            and odometry_controls != model.config.decoder.odometry_controls:
+        raise ValueError(f"export_weights cannot switch decoder.odometry_controls from "
+                         f"{model.config.decoder.odometry_controls!r} to {odometry_controls!r}: the 'predicted' forecast "
+                         f"has weights of its own. Train or fine-tune (--init-from) for it.")
     if odometry_controls is not None or decoder:
         changes["decoder"] = {**(decoder or {}), **({} if odometry_controls is None else
                                                     {"odometry_controls": odometry_controls})}

@@ -64,6 +64,13 @@ from pfp_rl.training.pretrain import pretrain_perception
 __all__ = ["train", "TrainResult", "TrainingDiverged", "LOSS_NAMES", "sample_diversity"]
 
 LOSS_NAMES = ("loss_segmentation", "loss_depth", "loss_flow", "loss_kl", "loss_control")
+OPTIONAL_LOSS_NAMES = ("loss_ego_controls",)
+"""Terms only some models have (the ego-control forecast of ``decoder.odometry_controls="predicted"``)."""
+
+
+def loss_names(terms: TensorDictBase) -> tuple[str, ...]:
+    """The terms of a :class:`PFPLoss` output that sum to the training loss."""
+    return LOSS_NAMES + tuple(name for name in OPTIONAL_LOSS_NAMES if name in terms.keys())
 Sampler = Callable[[], TensorDictBase]
 """Returns one training batch ``[B]`` with entries ``[B, S, ...]`` (``pfp_rl.data.dataset``'s sequence sampler)."""
 
@@ -146,7 +153,7 @@ def evaluate_losses(loss_fn: PFPLoss, model: PFPModel, batches: list[TensorDictB
     for batch in batches:
         batch = batch.to(device)
         losses = loss_fn(batch)
-        values = {name: float(losses[name]) for name in LOSS_NAMES}
+        values = {name: float(losses[name]) for name in loss_names(losses)}
         values["loss"] = sum(values.values())
         values.update(sample_diversity(model, batch, samples=samples))
         for name, value in values.items():
@@ -384,10 +391,11 @@ def _optimise(train_loss, batch: TensorDictBase, optimizer: torch.optim.Optimize
     """One clipped Adam step on ``batch``; its losses and gradient norm. A non-finite loss or gradient on any
     rank stops the run (:class:`TrainingDiverged`), the last good checkpoint kept."""
     terms = train_loss(batch)
-    total = sum(terms[name] for name in LOSS_NAMES)
+    names = loss_names(terms)
+    total = sum(terms[name] for name in names)
     if any_rank(not bool(torch.isfinite(total)), info):
         _diverged(f"The training loss became non-finite at step {step + 1}: "
-                  + ", ".join(f"{n}={terms[n].item():.4g}" for n in LOSS_NAMES), ckpt_path)
+                  + ", ".join(f"{n}={terms[n].item():.4g}" for n in names), ckpt_path)
     optimizer.zero_grad(set_to_none=True)
     total.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_(params, grad_clip)
@@ -395,7 +403,7 @@ def _optimise(train_loss, batch: TensorDictBase, optimizer: torch.optim.Optimize
         _diverged(f"The gradient norm became {float(grad_norm)} at step {step + 1} (loss {float(total):.4g})",
                   ckpt_path)
     optimizer.step()
-    return {**{name: terms[name].item() for name in LOSS_NAMES}, "loss": total.item(), "grad_norm": float(grad_norm)}
+    return {**{name: terms[name].item() for name in names}, "loss": total.item(), "grad_norm": float(grad_norm)}
 
 
 def _train(config: PFPConfig, info: DistInfo, *, sample, eval_batches, data, eval_data, out: Path, resume: bool,

@@ -321,6 +321,35 @@ def test_action_driven_odometry_moves_the_view_as_the_action_moves_the_ego():
     check_env_specs(PFPWorldModelEnv(_odometry_model(), context=single, kinematics=EgoKinematics()))
 
 
+def test_a_forecasting_world_model_moves_the_view_along_its_forecast_as_the_model_does():
+    config = CFG.replace(future={"action_conditioning": False}, decoder={
+        "present_path": "warp", "pinned_class": 4, "odometry": True, "odometry_controls": "predicted"})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, 0.5], [0.0, 0.0], [0.3, 0.0]]))
+    n_f = config.data.future_frames
+    with torch.no_grad():  # the forecast speeds up by 1 m/s per frame and steers a little
+        head = model.parts["ego_controls"]
+        head.residual.bias.copy_(torch.stack([torch.arange(1.0, n_f + 1) / head.scales[0],
+                                              torch.full((n_f,), 0.05) / head.scales[1]], -1).flatten())
+    env = PFPWorldModelEnv(model)
+    context = _context(2).update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1)})
+    with pytest.raises(ValueError, match="forecasts the ego's controls from its command"):
+        env.reset(context.exclude(keys.COMMAND))
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        state = env.reset(context)
+        out = _rollout(env, state, n_f + 2, torch.zeros(2))
+        own = model(context.clone())
+    assert state[keys.ANCHOR_EGO_FLOWS].shape == (2, n_f, 2, H, W)
+    assert out["next", keys.ANCHOR_STEP][0, :, 0].tolist() == list(range(1, n_f + 3))
+    imagined = out["next", keys.PRED_FLOW]
+    assert torch.allclose(imagined[:, :n_f], own.get(keys.PRED_FLOW), atol=1e-5)
+    assert not torch.allclose(imagined[:, :n_f], imagined[:, :1].expand_as(imagined[:, :n_f]))  # each its own
+    assert torch.allclose(imagined[:, n_f:], imagined[:, n_f - 1 : n_f].expand(-1, 2, -1, -1, -1), atol=1e-5)
+    single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1)})
+    check_env_specs(PFPWorldModelEnv(model, context=single))
+
+
 def test_action_driven_odometry_needs_a_model_with_odometry(model):
     with pytest.raises(ValueError, match="decoder.present_path and decoder.odometry must be True"):
         PFPWorldModelEnv(model, kinematics=EgoKinematics())

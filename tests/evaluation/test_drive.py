@@ -117,7 +117,8 @@ def test_leaving_the_road_is_counted_in_completion_and_does_not_end_the_episode(
     steer_right = lambda td: td.set(keys.ACTION, torch.tensor([0.0, 0.3]))  # noqa: E731 - off the lanes
     result, frames = _episode(env, steer_right, policy="steer", episode=0, steps_cap=15, limit=limit, record=True)
     env.close()
-    on_road = frames[4]  # highway-env's vehicle.on_road after each step (after pixels, odometry, actions, speeds)
+    on_road = frames[5]  # highway-env's vehicle.on_road after each step (after pixels, odometry, commands, actions, speeds)
+    assert frames[2].shape == (15,) and frames[2].dtype == torch.int64  # the command of each frame
     assert result.steps == 15 and not result.collision  # highway-env does not end it, and neither does drive
     assert result.on_road == pytest.approx(sum(on_road) / 15) and not all(on_road) and on_road[0]
     # completion stops at the first step off the road: the steps before it, over the time limit
@@ -137,6 +138,22 @@ def test_an_odometry_model_imagines_along_an_episode_and_plans_from_the_env_spee
     results = drive("plan", checkpoint=path, scenario="highway", episodes=1, max_steps=2, video_dir=tmp_path,
                     num_candidates=6, top_k=2, optim_steps=1)
     assert results[0].steps == 2 and (tmp_path / "plan_highway_ep0.gif").stat().st_size > 0
+
+
+def test_a_forecasting_model_imagines_along_an_episode_with_its_commands(tmp_path):
+    config = CFG.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                                  "odometry_controls": "predicted"})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    h, w = config.data.image_size
+    pixels, odometry = torch.zeros(5, 3, h, w, dtype=torch.uint8), torch.ones(5, 2)
+    with pytest.raises(ValueError, match=r"needs commands \[S\] = \(5,\)"):
+        imagine_along(model, pixels, torch.zeros(5, 2), odometry=odometry)
+    seg = imagine_along(model, pixels, torch.zeros(5, 2), odometry=odometry, commands=torch.zeros(5, dtype=torch.long))
+    assert seg.shape == (5, config.data.future_frames, h, w)
+    path = save_checkpoint(tmp_path / "forecast.pt", model=model, rng=False)
+    results = drive("imitation", checkpoint=path, scenario="highway", episodes=1, max_steps=2, video_dir=tmp_path)
+    assert results[0].steps == 2 and (tmp_path / "imitation_highway_ep0.gif").stat().st_size > 0
 
 
 @pytest.mark.parametrize("controls, read", [("last", 0), ("next", 1)])

@@ -73,7 +73,7 @@ def test_drive_video_frames_carry_titles_the_step_and_the_status(tmp_path, monke
     monkeypatch.setattr(drive_module, "_write_video", lambda path, frames, **kw: (recorded.append(frames),
                                                                                   write(path, frames, **kw)))
     drive("expert", model=build_model(CFG), scenario="highway", episodes=1, max_steps=3, video_dir=tmp_path)
-    _, _, _, speeds, on_road, collided = recorded[0]  # pixels, odometry, actions, ...
+    _, _, _, _, speeds, on_road, collided = recorded[0]  # pixels, odometry, commands, actions, ...
     frames = _frames(tmp_path / "expert_highway_ep0.gif")
     assert len(frames) == 3
     width, line = frames[0].shape[1], video.LINE_HEIGHT
@@ -93,7 +93,8 @@ def test_drive_video_frames_carry_titles_the_step_and_the_status(tmp_path, monke
 
 def test_drive_video_marks_a_collision_and_leaving_the_road(tmp_path):
     pixels = torch.randint(0, 256, (3, 3, 32, 32), dtype=torch.uint8)
-    recording = (pixels, torch.zeros(3, 2), torch.zeros(3, 2), [5.0, 5.0, 4.0], [True, False, True], [False, False, True])
+    recording = (pixels, torch.zeros(3, 2), torch.zeros(3, dtype=torch.long), torch.zeros(3, 2), [5.0, 5.0, 4.0],
+                 [True, False, True], [False, False, True])
     drive_module._write_video(tmp_path / "v.gif", recording, model=None, reward=None, frame_rate=5)
     status = [frame[:video.LINE_HEIGHT] for frame in _frames(tmp_path / "v.gif")]
     assert not _has(status[0], video.ALERT) and _has(status[1], video.ALERT) and _has(status[2], video.ALERT)

@@ -211,6 +211,13 @@ def test_a_model_trained_on_the_next_controls_is_exported_to_read_the_last_ones(
     assert weights_digest(target) == weights_digest(load_model(source))
     with pytest.raises(ValueError, match="Unknown decoder.odometry_controls 'now'"):
         export_weights(source, tmp_path / "bad.pt", odometry_controls="now")
+    with pytest.raises(ValueError, match="cannot switch decoder.odometry_controls from 'next' to 'predicted'"):
+        export_weights(source, tmp_path / "bad.pt", odometry_controls="predicted")
+    forecast = save_checkpoint(tmp_path / "forecast.pt", step=1, model=build_model(
+        cfg.replace(decoder={"odometry_controls": "predicted"})))
+    with pytest.raises(ValueError, match="from 'predicted' to 'last'.*weights of its own"):
+        export_weights(forecast, tmp_path / "bad.pt", odometry_controls="last")
+    assert load_model(export_weights(forecast, tmp_path / "same.pt")).io.ego_forecast
 
 
 def test_weight_free_decoder_options_are_set_on_the_exported_copy_and_no_others(tmp_path):

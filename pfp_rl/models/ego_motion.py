@@ -1,0 +1,82 @@
+"""The ego's own controls over the coming frames, forecast from what is known at t (issue 11, our departure).
+
+In an ego-centred view the static scene moves by the inverse of the ego's motion, and the odometry
+(:mod:`pfp_rl.models.odometry_flow`) turns a speed and a steering angle into that motion. Reading the controls
+applied over the last frame (``decoder.odometry_controls="last"``) forecasts that the ego keeps doing what it
+did; but the ego brakes behind a car, follows the lane into a bend and turns where its command says. Measured
+on the 64 tuning windows with the shipped weights (docs/LEARNING.md, "The ego's own future"): the true future
+controls, read step by step, lift M_perception from +10.8% to +48.2% over Repeat frame. That is the largest
+error left, and one a forecaster can learn: the expert's future controls are in every training window.
+
+:class:`EgoControlPredictor` forecasts frame t+i's speed and steering (i = 0 .. N_f - 1: what the ego applies
+from t+i to t+i+1) from the present dynamics z_t (the road ahead, the cars), the high-level command (which way
+at the junction) and the controls applied over the last frame, as residuals on those. It reads no earlier
+controls: the rate of change they carry did not help at the junctions and cost about 2 points on a racetrack
+no part was trained on (a prototype on frozen features, docs/LEARNING.md). Its last layer starts at zero, so an untrained predictor reads exactly the last controls (the ``"last"`` model).
+It is trained by its own loss (``loss_ego_controls`` of :class:`~pfp_rl.objectives.PFPLoss`, in the control
+config's units) on a detached z_t: it does not change the world model's other gradients through the trunk.
+Trained on the junctions, it wins there (M_perception +10.8% -> +16.1% on the tuning windows) and does not
+transfer to the highway's and merge's speeds (-13.6% -> -46.3%, -59.5% -> -206.7%), so it is an option
+(``decoder.odometry_controls="predicted"``), not the ``cpu`` preset's choice.
+
+Shapes:
+    z [*, C_d, h, w], command [*] (int), speed and steering [*, 1] (applied over the last frame, m/s and rad)
+    -> speed, steering [*, N_f, 1]
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+__all__ = ["EgoControlPredictor"]
+
+
+class EgoControlPredictor(nn.Module):
+    """Frame t+i's speed and steering, i < ``future_frames``, as residuals on the last applied ones.
+
+    Args:
+        in_channels: C_d, the dynamics' channels.
+        future_frames: N_f.
+        num_commands: size of the command one-hot.
+        speed_scale, steering_scale: the units it works in (``control.speed_scale``, ``steering_scale``).
+        channels, hidden, pool_size: width of its two stride-2 convolutions, of its two dense layers, and the
+            grid the convolved map is pooled to (where things are in the view matters: the bend ahead).
+
+    Examples:
+        >>> head = EgoControlPredictor(8, future_frames=3, num_commands=4)
+        >>> speed, steering = head(torch.zeros(1, 8, 8, 8), torch.tensor([0]), torch.full((1, 1), 5.0), torch.zeros(1, 1))
+        >>> speed.squeeze(-1).tolist()  # untrained: the last applied speed at every step
+        [[5.0, 5.0, 5.0]]
+    """
+
+    def __init__(self, in_channels: int, *, future_frames: int, num_commands: int,
+                 speed_scale: float = 1.0, steering_scale: float = 1.0, channels: int = 32, hidden: int = 256,
+                 pool_size: int = 4) -> None:
+        super().__init__()
+        if future_frames < 1:
+            raise ValueError(f"future_frames must be >= 1, got {future_frames}.")
+        self.future_frames, self.num_commands = future_frames, num_commands
+        self.register_buffer("scales", torch.tensor([float(speed_scale), float(steering_scale)]), persistent=False)
+        self.encoder = nn.Sequential(
+            nn.Conv2d(in_channels, channels, 3, stride=2, padding=1), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.ReLU(),
+            nn.AdaptiveAvgPool2d(pool_size), nn.Flatten())
+        self.dense = nn.Sequential(nn.Linear(channels * pool_size ** 2 + num_commands + 2, hidden), nn.ReLU(),
+                                   nn.Linear(hidden, hidden), nn.ReLU())
+        self.residual = nn.Linear(hidden, 2 * future_frames)
+        nn.init.zeros_(self.residual.weight)
+        nn.init.zeros_(self.residual.bias)
+
+    def forward(self, z: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
+                steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lead = z.shape[:-3]
+        if tuple(speed.shape) != (*lead, 1) or tuple(steering.shape) != (*lead, 1):
+            raise ValueError(f"EgoControlPredictor reads the controls applied over the last frame: speed and steering "
+                             f"[*, 1] = {(*lead, 1)}, got {tuple(speed.shape)} and {tuple(steering.shape)}.")
+        last = torch.cat([speed, steering], dim=-1).to(z.dtype)  # [*, 2]
+        one_hot = F.one_hot(command.long().reshape(lead), self.num_commands).to(z.dtype)
+        x = torch.cat([self.encoder(z.reshape(-1, *z.shape[-3:])).reshape(*lead, -1), one_hot, last / self.scales],
+                      dim=-1)
+        future = last.unsqueeze(-2) + self.residual(self.dense(x)).unflatten(-1, (self.future_frames, 2)) * self.scales
+        return future[..., :1], future[..., 1:]
