@@ -266,7 +266,13 @@ class DecoderConfig:
     controls) by :class:`~pfp_rl.models.ego_motion.EgoControlPredictor`, starting at the last ones and trained on
     the data's future controls (``loss.lambda_ego_controls``). Trained by the one-hour recipe on the junctions it
     won 5.3 points there and lost 1.7 on the racetrack, 33 on the highway and 147 on merge, whose speeds it never
-    saw (docs/LEARNING.md, "The ego's own future"): not in the ``cpu`` preset."""
+    saw, unless held to the training data's speeds (``forecast_top_speed``; docs/LEARNING.md, "The ego's own
+    future"): not in the ``cpu`` preset."""
+    forecast_top_speed: float | None = None
+    """With ``odometry_controls="predicted"``: the speed (m/s) up to which the forecast's residuals on the last
+    controls apply in full; they fade out linearly to none at 1.5 times it, where the forecast reads the last
+    controls. The junctions the forecast learns from never go faster than 10 m/s; on the highway's 20-24 m/s it
+    turned the view (docs/LEARNING.md, "The ego's own future"). None: no limit. No weights."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
@@ -315,6 +321,10 @@ class DecoderConfig:
         require(not self.pin_argmax or self.pinned_class >= 0,
                "decoder.pin_argmax=True gives the pinned class its present pixels: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
+        require(self.forecast_top_speed is None or (isinstance(self.forecast_top_speed, (int, float))
+                                                     and not isinstance(self.forecast_top_speed, bool)
+                                                     and self.forecast_top_speed > 0),
+                f"decoder.forecast_top_speed is a speed in m/s > 0, or none for no limit; got {self.forecast_top_speed!r}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,

@@ -16,8 +16,9 @@ no part was trained on (a prototype on frozen features, docs/LEARNING.md). Its l
 It is trained by its own loss (``loss_ego_controls`` of :class:`~pfp_rl.objectives.PFPLoss`, in the control
 config's units) on a detached z_t: it does not change the world model's other gradients through the trunk.
 Trained on the junctions, it wins there (M_perception +10.8% -> +16.1% on the tuning windows) and does not
-transfer to the highway's and merge's speeds (-13.6% -> -46.3%, -59.5% -> -206.7%), so it is an option
-(``decoder.odometry_controls="predicted"``), not the ``cpu`` preset's choice.
+transfer to the highway's and merge's speeds (-13.6% -> -46.3%, -59.5% -> -206.7%) unless it is held to the
+training data's speeds (``decoder.forecast_top_speed``: -13.4%, -61.5%); it is an option
+(``decoder.odometry_controls="predicted"``), not yet the ``cpu`` preset's choice.
 
 Shapes:
     z [*, C_d, h, w], command [*] (int), speed and steering [*, 1] (applied over the last frame, m/s and rad)

@@ -81,23 +81,32 @@ class PresentControl(nn.Module):
 class EgoControlForecast(nn.Module):
     """The ego's controls over the next N_f frames (:class:`~pfp_rl.models.ego_motion.EgoControlPredictor`) from
     z_t, without a gradient path back into the dynamics, the present frame's command and the controls applied
-    over the last frame (a dataset's frame t-1).
+    over the last frame (a dataset's frame t-1). With ``top_speed`` (m/s, ``decoder.forecast_top_speed``) the
+    forecast's residuals on the last controls fade out linearly from ``top_speed`` to ``1.5 * top_speed``, where
+    the forecast is the last controls.
 
     Shapes:
         dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], speed and steering
         [*, S'', 1] (S'' >= present_index) -> speed, steering [*, N_f, 1]
     """
 
-    def __init__(self, predictor: EgoControlPredictor, *, present_index: int) -> None:
+    def __init__(self, predictor: EgoControlPredictor, *, present_index: int, top_speed: float | None = None) -> None:
         super().__init__()
-        self.predictor, self.present_index = predictor, present_index
+        self.predictor, self.present_index, self.top_speed = predictor, present_index, top_speed
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lead, p = dynamics.shape[:-4], self.present_index
         if command.ndim == len(lead) + 1:
             command = command[..., p]
-        return self.predictor(dynamics[..., p, :, :, :].detach(), command, speed[..., p - 1, :], steering[..., p - 1, :])
+        last_speed, last_steering = speed[..., p - 1, :], steering[..., p - 1, :]
+        forecast = self.predictor(dynamics[..., p, :, :, :].detach(), command, last_speed, last_steering)
+        if self.top_speed is None:
+            return forecast
+        # full residuals up to top_speed, none from 1.5 x top_speed: the last controls where the forecast never was
+        weight = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0).unsqueeze(-2)
+        return tuple(last.unsqueeze(-2) + weight * (value - last.unsqueeze(-2))
+                     for value, last in zip(forecast, (last_speed, last_steering)))
 
 
 class OptionalStage(TensorDictModuleBase):

@@ -131,6 +131,26 @@ def test_the_pfp_loss_trains_the_forecast_on_the_future_controls_and_nothing_els
     assert "loss_ego_controls" not in PFPLoss.from_config(last.train(), config)(batch).keys()
 
 
+def test_above_the_top_speed_the_forecast_fades_out_to_the_last_controls():
+    model, config = _model("predicted")
+    n_f, p = config.data.future_frames, config.data.present_index
+    with torch.no_grad():  # a forecast of +1 m/s and +0.1 rad at every frame
+        model.parts["ego_controls"].residual.bias.copy_((torch.tensor([1.0, 0.1]) / model.parts["ego_controls"].scales)
+                                                        .repeat(n_f))
+    gated = type(model)(config.replace(decoder={"forecast_top_speed": 10.0}), model.parts, "none")
+    batch = _batch(config)
+    for last, weight in ((8.0, 1.0), (12.5, 0.5), (15.0, 0.0), (25.0, 0.0)):
+        speed = batch.get(keys.SPEED).clone()
+        speed[:, p - 1] = last
+        with torch.no_grad():
+            out = gated(batch.clone().set(keys.SPEED, speed))
+        assert torch.allclose(out.get(keys.EGO_SPEED)[..., 0], torch.full((2, n_f), last + weight))
+        steer = batch.get(keys.STEERING)[:, p - 1 : p, 0].expand(-1, n_f)
+        assert torch.allclose(out.get(keys.EGO_STEERING)[..., 0], steer + 0.1 * weight)
+    with pytest.raises(ValueError, match="forecast_top_speed is a speed in m/s > 0"):
+        config.replace(decoder={"forecast_top_speed": 0})
+
+
 def test_predicted_controls_need_the_odometry():
     with pytest.raises(ValueError, match="odometry_controls='predicted' forecasts the controls the odometry reads"):
         PFPConfig.preset("debug").replace(decoder={"odometry_controls": "predicted"})
