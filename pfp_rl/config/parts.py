@@ -324,7 +324,8 @@ class DecoderConfig:
         require(self.forecast_top_speed is None or (isinstance(self.forecast_top_speed, (int, float))
                                                      and not isinstance(self.forecast_top_speed, bool)
                                                      and self.forecast_top_speed > 0),
-                f"decoder.forecast_top_speed is a speed in m/s > 0, or none for no limit; got {self.forecast_top_speed!r}.")
+                f"decoder.forecast_top_speed is a speed in m/s > 0, or none for no limit; got "
+                f"{self.forecast_top_speed!r}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,
@@ -349,6 +350,12 @@ class DecoderConfig:
         for flag in ("rigid_flow", "present_flow", "odometry", "detach_warp"):
             require(not getattr(self, flag) or self.present_path == "warp",
                    f"decoder.{flag}=True needs decoder.present_path='warp', got {self.present_path!r}.")
+
+    @property
+    def forecasts_ego_controls(self) -> bool:
+        """Whether the odometry reads the ego's forecast controls (``odometry_controls="predicted"``, which needs
+        ``odometry``): the model then has an :class:`~pfp_rl.models.ego_motion.EgoControlPredictor`."""
+        return self.odometry and self.odometry_controls == "predicted"
 
     @property
     def odometry_lag(self) -> int:

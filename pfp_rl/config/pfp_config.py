@@ -53,8 +53,8 @@ class PFPConfig:
                f"decoder.present_flow=True reads frames (t-1, t): it needs data.past_frames >= 2, got "
                f"{self.data.past_frames}.")
         require(not (self.decoder.odometry and self.decoder.odometry_controls != "next") or self.data.past_frames >= 2,
-                f"decoder.odometry_controls={self.decoder.odometry_controls!r} reads frame t-1's speed and steering: it "
-                f"needs data.past_frames >= 2, got {self.data.past_frames}.")
+                f"decoder.odometry_controls={self.decoder.odometry_controls!r} reads frame t-1's speed and steering: "
+                f"it needs data.past_frames >= 2, got {self.data.past_frames}.")
         require(self.decoder.odometry_controls != "predicted" or self.decoder.odometry,
                 "decoder.odometry_controls='predicted' forecasts the controls the odometry reads: set "
                 "decoder.odometry=true (with decoder.present_path='warp') too.")

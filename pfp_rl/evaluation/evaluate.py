@@ -211,7 +211,8 @@ def _ego_forecast(sampled: TensorDictBase, batch: TensorDictBase, *, present_ind
     and the last applied ones, frame t-1's [B, 1, 2], on the CPU."""
     forecast = torch.cat([sampled.get(keys.EGO_SPEED)[0], sampled.get(keys.EGO_STEERING)[0]], -1).cpu()
     controls = torch.cat([batch.get(keys.SPEED), batch.get(keys.STEERING)], -1).cpu()
-    return forecast, controls[:, present_index : present_index + future_frames], controls[:, present_index - 1 : present_index]
+    p = present_index
+    return forecast, controls[:, p : p + future_frames], controls[:, p - 1 : p]
 
 
 def _ego_forecast_mae(parts: list) -> dict[str, list[float]]:

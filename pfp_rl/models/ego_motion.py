@@ -12,7 +12,8 @@ error left, and one a forecaster can learn: the expert's future controls are in 
 from t+i to t+i+1) from the present dynamics z_t (the road ahead, the cars), the high-level command (which way
 at the junction) and the controls applied over the last frame, as residuals on those. It reads no earlier
 controls: the rate of change they carry did not help at the junctions and cost about 2 points on a racetrack
-no part was trained on (a prototype on frozen features, docs/LEARNING.md). Its last layer starts at zero, so an untrained predictor reads exactly the last controls (the ``"last"`` model).
+no part was trained on (a prototype on frozen features, docs/LEARNING.md). Its last layer starts at zero, so
+an untrained predictor reads exactly the last controls (the ``"last"`` model).
 It is trained by its own loss (``loss_ego_controls`` of :class:`~pfp_rl.objectives.PFPLoss`, in the control
 config's units) on a detached z_t: it does not change the world model's other gradients through the trunk.
 Trained on the junctions, it wins there (M_perception +10.8% -> +16.1% on the tuning windows) and does not
@@ -46,7 +47,8 @@ class EgoControlPredictor(nn.Module):
 
     Examples:
         >>> head = EgoControlPredictor(8, future_frames=3, num_commands=4)
-        >>> speed, steering = head(torch.zeros(1, 8, 8, 8), torch.tensor([0]), torch.full((1, 1), 5.0), torch.zeros(1, 1))
+        >>> speed, steering = head(torch.zeros(1, 8, 8, 8), torch.tensor([0]), torch.full((1, 1), 5.0),
+        ...                        torch.zeros(1, 1))
         >>> speed.squeeze(-1).tolist()  # untrained: the last applied speed at every step
         [[5.0, 5.0, 5.0]]
     """

@@ -89,7 +89,7 @@ class ModelIO:
                    action_conditioned=config.future.action_conditioning, action_dim=config.future.action_dim,
                    hidden_shape=(config.future.layers, config.dynamics.out_channels, fh, fw),
                    odometry=config.decoder.odometry,
-                   ego_forecast=config.decoder.odometry and config.decoder.odometry_controls == "predicted")
+                   ego_forecast=config.decoder.forecasts_ego_controls)
 
 
 class PFPModel(TensorDictSequential):
@@ -392,7 +392,7 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
             parts["present_flow"] = FlowEstimator()
         if dec.odometry:
             parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size), trainable=not dec.freeze_odometry)
-        if dec.odometry and dec.odometry_controls == "predicted":
+        if dec.forecasts_ego_controls:
             ctl = config.control
             parts["ego_controls"] = EgoControlPredictor(
                 c_d, future_frames=data.future_frames, num_commands=data.num_commands,

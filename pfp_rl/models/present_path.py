@@ -337,7 +337,7 @@ class PresentAnchoredDecoders(nn.Module):
         displacement = torch.zeros_like(anchor["observed_flow"])
         outputs = []
         for i in range(g.shape[-4]):
-            step_anchor = anchor if ego is None else dict(anchor, observed_flow=anchor["observed_flow"] + ego[..., i, :, :, :])
-            *frame, displacement = self.anchored_step(step_anchor, *(c[..., i, :, :, :] for c in corrections), displacement)
+            step = anchor if ego is None else dict(anchor, observed_flow=anchor["observed_flow"] + ego[..., i, :, :, :])
+            *frame, displacement = self.anchored_step(step, *(c[..., i, :, :, :] for c in corrections), displacement)
             outputs.append(frame)
         return tuple(torch.stack(frames, dim=-4) for frames in zip(*outputs))

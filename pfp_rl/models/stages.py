@@ -49,6 +49,11 @@ class FutureRollout(nn.Module):
         return self.predictor.rollout(latent, dynamics[..., t, :, :, :], steps=self.future_frames, actions=actions)
 
 
+def _present_command(command: torch.Tensor, batch_dims: int, present_index: int) -> torch.Tensor:
+    """The present frame's command: [*, S'] (one per frame, S' > present_index) or [*] -> [*]."""
+    return command[..., present_index] if command.ndim == batch_dims + 1 else command
+
+
 class PresentControl(nn.Module):
     """The control head on z_t with the present frame's command.
 
@@ -69,8 +74,7 @@ class PresentControl(nn.Module):
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor,
                 speed: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         lead = dynamics.shape[:-4]
-        if command.ndim == len(lead) + 1:  # one command per frame (any number of frames): the present's
-            command = command[..., self.present_index]
+        command = _present_command(command, len(lead), self.present_index)
         if speed is not None and speed.ndim == len(lead) + 2:  # one speed per frame: the present's
             speed = speed[..., self.present_index, :]
         z = dynamics[..., self.present_index, :, :, :]
@@ -97,8 +101,7 @@ class EgoControlForecast(nn.Module):
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         lead, p = dynamics.shape[:-4], self.present_index
-        if command.ndim == len(lead) + 1:
-            command = command[..., p]
+        command = _present_command(command, len(lead), p)
         last_speed, last_steering = speed[..., p - 1, :], steering[..., p - 1, :]
         forecast = self.predictor(dynamics[..., p, :, :, :].detach(), command, last_speed, last_steering)
         if self.top_speed is None:
@@ -164,4 +167,5 @@ class LatentSampler(TensorDictModuleBase):
         return self.sampler(tensordict)
 
 
-__all__ = ["LATENT_SOURCES", "EgoControlForecast", "FutureRollout", "LatentSampler", "LatentSource", "OptionalStage", "PresentControl"]
+__all__ = ["LATENT_SOURCES", "EgoControlForecast", "FutureRollout", "LatentSampler", "LatentSource", "OptionalStage",
+           "PresentControl"]

@@ -139,10 +139,17 @@ def control_loss(
         speed_target, steer_target [*, N_c, 1] -> [*]
     """
     n_c = speed_target.shape[-2]
-    speed_error = speed_target - extrapolate_control(speed_hat, accel_hat, n_c)
-    steer_error = steer_target - extrapolate_control(steer_hat, steer_rate_hat, n_c)
-    squared = (speed_error / speed_scale).square() + (steer_error / steering_scale).square()
-    return discounted_sum(squared.squeeze(-1), gamma)
+    squared = _squared_control_error(extrapolate_control(speed_hat, accel_hat, n_c),
+                                     extrapolate_control(steer_hat, steer_rate_hat, n_c), speed_target, steer_target,
+                                     speed_scale=speed_scale, steering_scale=steering_scale)
+    return discounted_sum(squared, gamma)
+
+
+def _squared_control_error(speed_hat: Tensor, steer_hat: Tensor, speed_target: Tensor, steer_target: Tensor, *,
+                           speed_scale: float, steering_scale: float) -> Tensor:
+    """Per frame, the squared speed and steering errors in the control units, summed: [*, N, 1] (all four) -> [*, N]."""
+    speed = ((speed_target - speed_hat) / speed_scale).square()
+    return (speed + ((steer_target - steer_hat) / steering_scale).square()).squeeze(-1)
 
 
 def ego_control_loss(speed_hat: Tensor, steer_hat: Tensor, speed_target: Tensor, steer_target: Tensor, *,
@@ -159,8 +166,8 @@ def ego_control_loss(speed_hat: Tensor, steer_hat: Tensor, speed_target: Tensor,
         ...                  torch.tensor([[[0.0], [0.2]]]), speed_scale=2.0, steering_scale=0.2)
         tensor([0.6250])
     """
-    squared = ((speed_target - speed_hat) / speed_scale).square() + ((steer_target - steer_hat) / steering_scale).square()
-    return squared.squeeze(-1).mean(-1)
+    return _squared_control_error(speed_hat, steer_hat, speed_target, steer_target, speed_scale=speed_scale,
+                                  steering_scale=steering_scale).mean(-1)
 
 
 def diagonal_gaussian_kl(loc_q: Tensor, scale_q: Tensor, loc_p: Tensor, scale_p: Tensor) -> Tensor:

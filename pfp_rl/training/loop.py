@@ -71,6 +71,8 @@ OPTIONAL_LOSS_NAMES = ("loss_ego_controls",)
 def loss_names(terms: TensorDictBase) -> tuple[str, ...]:
     """The terms of a :class:`PFPLoss` output that sum to the training loss."""
     return LOSS_NAMES + tuple(name for name in OPTIONAL_LOSS_NAMES if name in terms.keys())
+
+
 Sampler = Callable[[], TensorDictBase]
 """Returns one training batch ``[B]`` with entries ``[B, S, ...]`` (``pfp_rl.data.dataset``'s sequence sampler)."""
 
