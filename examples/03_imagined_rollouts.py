@@ -43,9 +43,11 @@ def main(argv: list[str] | None = None) -> torch.Tensor:
 
     env = make_highway_env(args.scenario, image_size=data.image_size, expert=True, seed=args.seed)
     # the context: T real frames, in the dataset's layout (frame i's speed and steering [T, 1], which an
-    # odometry model reads, are those applied from frame i to i + 1); K copies for K latents
+    # odometry model reads, are those applied from frame i to i + 1, and the command [T], which a model that
+    # forecasts the ego's controls reads); K copies for K latents
     past = frames_from_transitions(env.rollout(data.past_frames, break_when_any_done=False))
-    context = TensorDict({key: past[key] for key in (keys.PIXELS, keys.SPEED, keys.STEERING)}).expand(args.samples)
+    context = TensorDict({key: past[key] for key in (keys.PIXELS, keys.SPEED, keys.STEERING, keys.COMMAND)})
+    context = context.expand(args.samples)
 
     torch.manual_seed(args.seed)
     world = PFPWorldModelEnv(model, reward=SceneReward.from_bev_spec(env.session.spec))

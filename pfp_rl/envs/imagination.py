@@ -117,4 +117,5 @@ class ImaginationStep(nn.Module):
         return (hidden, *self.decoders.decode(g, self.outputs))
 
 
-__all__ = ["PREDICTIONS", "ActionOdometryImaginationStep", "AnchoredImaginationStep", "ImaginationStep"]
+__all__ = ["PREDICTIONS", "ActionOdometryImaginationStep", "AnchoredImaginationStep", "ForecastEgoImaginationStep",
+           "ImaginationStep"]
