@@ -273,6 +273,13 @@ class DecoderConfig:
     controls apply in full; they fade out linearly to none at 1.5 times it, where the forecast reads the last
     controls. The junctions the forecast learns from never go faster than 10 m/s; on the highway's 20-24 m/s it
     turned the view (docs/LEARNING.md, "The ego's own future"). None: no limit. No weights."""
+    forecast_gain: float = 1.0
+    """With ``odometry_controls="predicted"``: the share in [0, 1] of the forecast's residuals on the last controls
+    that the odometry reads (times ``forecast_top_speed``'s fade): 1, the forecast as trained; 0, the last
+    controls. A shrinkage toward what is known: on the racetrack, never trained on, the full forecast's steering
+    is further from the truth than the last controls' (docs/LEARNING.md, "The ego's own future": at 0.25 the
+    model of 2026-12-22 is above the shipped weights on the junction and both racetrack tuning sets). No
+    weights."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
@@ -326,6 +333,10 @@ class DecoderConfig:
                                                      and self.forecast_top_speed > 0),
                 f"decoder.forecast_top_speed is a speed in m/s > 0, or none for no limit; got "
                 f"{self.forecast_top_speed!r}.")
+        require(isinstance(self.forecast_gain, (int, float)) and not isinstance(self.forecast_gain, bool)
+                and 0.0 <= self.forecast_gain <= 1.0,
+                f"decoder.forecast_gain is the share of the forecast's residuals kept, in [0, 1]; got "
+                f"{self.forecast_gain!r}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,

@@ -87,16 +87,17 @@ class EgoControlForecast(nn.Module):
     z_t, without a gradient path back into the dynamics, the present frame's command and the controls applied
     over the last frame (a dataset's frame t-1). With ``top_speed`` (m/s, ``decoder.forecast_top_speed``) the
     forecast's residuals on the last controls fade out linearly from ``top_speed`` to ``1.5 * top_speed``, where
-    the forecast is the last controls.
+    the forecast is the last controls; ``gain`` (``decoder.forecast_gain``, in [0, 1]) scales what is left of them.
 
     Shapes:
         dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], speed and steering
         [*, S'', 1] (S'' >= present_index) -> speed, steering [*, N_f, 1]
     """
 
-    def __init__(self, predictor: EgoControlPredictor, *, present_index: int, top_speed: float | None = None) -> None:
+    def __init__(self, predictor: EgoControlPredictor, *, present_index: int, top_speed: float | None = None,
+                 gain: float = 1.0) -> None:
         super().__init__()
-        self.predictor, self.present_index, self.top_speed = predictor, present_index, top_speed
+        self.predictor, self.present_index, self.top_speed, self.gain = predictor, present_index, top_speed, gain
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -104,10 +105,12 @@ class EgoControlForecast(nn.Module):
         command = _present_command(command, len(lead), p)
         last_speed, last_steering = speed[..., p - 1, :], steering[..., p - 1, :]
         forecast = self.predictor(dynamics[..., p, :, :, :].detach(), command, last_speed, last_steering)
-        if self.top_speed is None:
+        if self.top_speed is None and self.gain == 1.0:
             return forecast
-        # full residuals up to top_speed, none from 1.5 x top_speed: the last controls where the forecast never was
-        weight = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0).unsqueeze(-2)
+        weight = torch.full_like(last_speed, self.gain).unsqueeze(-2)
+        if self.top_speed is not None:  # full residuals up to top_speed, none from 1.5 x: the last controls there
+            fade = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0)
+            weight = weight * fade.unsqueeze(-2)
         return tuple(last.unsqueeze(-2) + weight * (value - last.unsqueeze(-2))
                      for value, last in zip(forecast, (last_speed, last_steering)))
 

@@ -151,6 +151,29 @@ def test_above_the_top_speed_the_forecast_fades_out_to_the_last_controls():
         config.replace(decoder={"forecast_top_speed": 0})
 
 
+def test_the_forecast_gain_shrinks_the_residuals_toward_the_last_controls():
+    model, config = _model("predicted")
+    n_f, p = config.data.future_frames, config.data.present_index
+    with torch.no_grad():  # a forecast of +1 m/s and +0.1 rad at every frame
+        model.parts["ego_controls"].residual.bias.copy_((torch.tensor([1.0, 0.1]) / model.parts["ego_controls"].scales)
+                                                        .repeat(n_f))
+    batch = _batch(config)
+    speed = batch.get(keys.SPEED).clone()
+    speed[:, p - 1] = 12.5  # half-way through forecast_top_speed=10's fade
+    batch.set(keys.SPEED, speed)
+    steer = batch.get(keys.STEERING)[:, p - 1 : p, 0].expand(-1, n_f)
+    for gain, top_speed, kept in ((0.0, None, 0.0), (0.25, None, 0.25), (1.0, None, 1.0), (0.5, 10.0, 0.25)):
+        shrunk = type(model)(config.replace(decoder={"forecast_gain": gain, "forecast_top_speed": top_speed}),
+                             model.parts, "none")
+        with torch.no_grad():
+            out = shrunk(batch.clone())
+        assert torch.allclose(out.get(keys.EGO_SPEED)[..., 0], torch.full((2, n_f), 12.5 + kept)), (gain, top_speed)
+        assert torch.allclose(out.get(keys.EGO_STEERING)[..., 0], steer + 0.1 * kept), (gain, top_speed)
+    for bad in (-0.1, 1.5, True, "half"):
+        with pytest.raises(ValueError, match=r"forecast_gain is the share of .* kept, in \[0, 1\]"):
+            config.replace(decoder={"forecast_gain": bad})
+
+
 def test_predicted_controls_need_the_odometry():
     with pytest.raises(ValueError, match="odometry_controls='predicted' forecasts the controls the odometry reads"):
         PFPConfig.preset("debug").replace(decoder={"odometry_controls": "predicted"})
