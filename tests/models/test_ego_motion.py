@@ -131,12 +131,18 @@ def test_the_pfp_loss_trains_the_forecast_on_the_future_controls_and_nothing_els
     assert "loss_ego_controls" not in PFPLoss.from_config(last.train(), config)(batch).keys()
 
 
-def test_above_the_top_speed_the_forecast_fades_out_to_the_last_controls():
+def _model_forecasting_a_constant_step():
+    """A ``"predicted"`` model whose forecast is the last controls + 1 m/s and + 0.1 rad at every frame."""
     model, config = _model("predicted")
-    n_f, p = config.data.future_frames, config.data.present_index
-    with torch.no_grad():  # a forecast of +1 m/s and +0.1 rad at every frame
+    with torch.no_grad():
         model.parts["ego_controls"].residual.bias.copy_((torch.tensor([1.0, 0.1]) / model.parts["ego_controls"].scales)
-                                                        .repeat(n_f))
+                                                        .repeat(config.data.future_frames))
+    return model, config
+
+
+def test_above_the_top_speed_the_forecast_fades_out_to_the_last_controls():
+    model, config = _model_forecasting_a_constant_step()
+    n_f, p = config.data.future_frames, config.data.present_index
     gated = type(model)(config.replace(decoder={"forecast_top_speed": 10.0}), model.parts, "none")
     batch = _batch(config)
     for last, weight in ((8.0, 1.0), (12.5, 0.5), (15.0, 0.0), (25.0, 0.0)):
@@ -152,11 +158,8 @@ def test_above_the_top_speed_the_forecast_fades_out_to_the_last_controls():
 
 
 def test_the_forecast_gain_shrinks_the_residuals_toward_the_last_controls():
-    model, config = _model("predicted")
+    model, config = _model_forecasting_a_constant_step()
     n_f, p = config.data.future_frames, config.data.present_index
-    with torch.no_grad():  # a forecast of +1 m/s and +0.1 rad at every frame
-        model.parts["ego_controls"].residual.bias.copy_((torch.tensor([1.0, 0.1]) / model.parts["ego_controls"].scales)
-                                                        .repeat(n_f))
     batch = _batch(config)
     speed = batch.get(keys.SPEED).clone()
     speed[:, p - 1] = 12.5  # half-way through forecast_top_speed=10's fade
