@@ -105,6 +105,7 @@ def main() -> int:
     parser.add_argument("--out", default="docs/MODEL.md")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the minutes of evaluation, not after
     torch.set_num_threads(args.threads)
     model = load_model(args.checkpoint)
     horizons = horizons_of(model.io.data.future_frames)

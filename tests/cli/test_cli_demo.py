@@ -130,7 +130,7 @@ def test_bad_input_gives_clear_errors(quick_demo, tmp_path, run_cli):
 def test_model_report_writes_per_scenario_tables(quick_demo, tmp_path):
     out, proc = quick_demo
     assert proc.returncode == 0
-    report = tmp_path / "MODEL.md"
+    report = tmp_path / "not_yet" / "MODEL.md"  # its folder is made before the evaluation, not after
     run = subprocess.run([sys.executable, str(REPO / "benchmarks" / "model_report.py"), "--checkpoint",
                           str(out / "run" / "checkpoints" / "latest.pt"), "--data", str(out / "data" / "test_intersection"),
                           "--sequences", "2", "--out", str(report)],
