@@ -10,8 +10,8 @@ import argparse
 import importlib
 import logging
 
-SUBCOMMANDS: tuple[str, ...] = ("params", "collect", "drive", "study", "train", "imitate", "evaluate", "visualize",
-                               "demo")
+SUBCOMMANDS: tuple[str, ...] = ("params", "collect", "drive", "study", "train", "imitate", "forecast", "evaluate",
+                               "visualize", "demo")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -267,7 +267,9 @@ class DecoderConfig:
     the data's future controls (``loss.lambda_ego_controls``). Trained by the one-hour recipe on the junctions it
     won 5.3 points there and lost 1.7 on the racetrack, 33 on the highway and 147 on merge, whose speeds it never
     saw, unless held to the training data's speeds (``forecast_top_speed``; docs/LEARNING.md, "The ego's own
-    future"): not in the ``cpu`` preset."""
+    future"). The ``cpu`` preset trains ``"last"``; the shipped model is ``"predicted"``, its forecast fitted after
+    the world model by ``pfp-rl fit-forecast`` (:mod:`pfp_rl.training.forecast_fit`: five members, gated by the
+    familiarity of z_t; docs/LEARNING.md, "A forecast fitted after the world model")."""
     forecast_top_speed: float | None = None
     """With ``odometry_controls="predicted"``: the speed (m/s) up to which the forecast's residuals on the last
     controls apply in full; they fade out linearly to none at 1.5 times it, where the forecast reads the last
@@ -280,6 +282,11 @@ class DecoderConfig:
     is further from the truth than the last controls' (docs/LEARNING.md, "The ego's own future": at 0.25 the
     model of 2026-12-22 is above the shipped weights on the junction and both racetrack tuning sets). No
     weights."""
+    forecast_members: int = 1
+    """With ``odometry_controls="predicted"``: how many :class:`~pfp_rl.models.ego_motion.EgoControlPredictor` s the
+    forecast averages (:class:`~pfp_rl.models.ego_motion.EgoControlEnsemble`; ``pfp-rl fit-forecast`` fits each on
+    its own bootstrap of the windows). On the shipped weights' tuning windows 5 members gave +28.9% at the junctions
+    against one member's +27.2% (docs/LEARNING.md, "A forecast fitted after the world model")."""
     detach_warp: bool = False
     """With ``present_path="warp"``: the segmentation and depth losses do not train the flow the present is
     moved along (it learns from the flow labels alone); off, their top-k gradients through the warp shape it."""
@@ -337,6 +344,10 @@ class DecoderConfig:
                 and 0.0 <= self.forecast_gain <= 1.0,
                 f"decoder.forecast_gain is the share of the forecast's residuals kept, in [0, 1]; got "
                 f"{self.forecast_gain!r}.")
+        require(isinstance(self.forecast_members, int) and not isinstance(self.forecast_members, bool)
+                and self.forecast_members >= 1,
+                f"decoder.forecast_members is how many forecasts are averaged, an int >= 1; got "
+                f"{self.forecast_members!r}.")
         require(self.odometry_controls in ODOMETRY_CONTROLS,
                 f"Unknown decoder.odometry_controls {self.odometry_controls!r}; expected one of {ODOMETRY_CONTROLS}.")
         require(not self.freeze_odometry or self.odometry,

@@ -18,8 +18,13 @@ It is trained by its own loss (``loss_ego_controls`` of :class:`~pfp_rl.objectiv
 config's units) on a detached z_t: it does not change the world model's other gradients through the trunk.
 Trained on the junctions, it wins there (M_perception +10.8% -> +16.1% on the tuning windows) and does not
 transfer to the highway's and merge's speeds (-13.6% -> -46.3%, -59.5% -> -206.7%) unless it is held to the
-training data's speeds (``decoder.forecast_top_speed``: -13.4%, -61.5%); it is an option
-(``decoder.odometry_controls="predicted"``), not yet the ``cpu`` preset's choice.
+training data's speeds (``decoder.forecast_top_speed``: -13.4%, -61.5%), and it costs the racetrack, never
+trained on, where the junctions' habit of steering back to straight after a bend is wrong on a long curve.
+
+:class:`EgoControlEnsemble` is the model's part: the mean of ``decoder.forecast_members`` such predictors, each
+fitted on its own bootstrap of encoded training windows after the world model (``pfp-rl fit-forecast``,
+:mod:`pfp_rl.training.forecast_fit`), its residuals gated by a :class:`~pfp_rl.models.familiarity.FamiliarityGate`:
+they apply where z_t is like the windows they were fitted on and fall back to the last controls elsewhere.
 
 Shapes:
     z [*, C_d, h, w], command [*] (int), speed and steering [*, 1] (applied over the last frame, m/s and rad)
@@ -31,7 +36,9 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["EgoControlPredictor"]
+from pfp_rl.models.familiarity import FamiliarityGate
+
+__all__ = ["EgoControlEnsemble", "EgoControlPredictor"]
 
 
 class EgoControlPredictor(nn.Module):
@@ -68,6 +75,13 @@ class EgoControlPredictor(nn.Module):
         self.dense = nn.Sequential(nn.Linear(channels * pool_size ** 2 + num_commands + 2, hidden), nn.ReLU(),
                                    nn.Linear(hidden, hidden), nn.ReLU())
         self.residual = nn.Linear(hidden, 2 * future_frames)
+        self.reset_parameters()
+
+    def reset_parameters(self) -> None:
+        """Fresh weights from torch's global generator, the last layer zero: the forecast is the last controls."""
+        for layer in (*self.encoder, *self.dense):
+            if hasattr(layer, "reset_parameters"):
+                layer.reset_parameters()
         nn.init.zeros_(self.residual.weight)
         nn.init.zeros_(self.residual.bias)
 
@@ -83,3 +97,39 @@ class EgoControlPredictor(nn.Module):
                       dim=-1)
         future = last.unsqueeze(-2) + self.residual(self.dense(x)).unflatten(-1, (self.future_frames, 2)) * self.scales
         return future[..., :1], future[..., 1:]
+
+
+class EgoControlEnsemble(nn.Module):
+    """The mean forecast of ``members`` :class:`EgoControlPredictor` s, its residuals on the last applied controls
+    times a :class:`~pfp_rl.models.familiarity.FamiliarityGate` of z_t (1 everywhere until fitted). Untrained, it
+    is the last controls; one member, ungated, is that member's forecast exactly.
+
+    Args:
+        in_channels: C_d, the dynamics' channels.
+        members: how many predictors are averaged (each fitted on its own bootstrap of the windows).
+        **predictor: the members' arguments (:class:`EgoControlPredictor`).
+
+    Examples:
+        >>> ensemble = EgoControlEnsemble(8, members=3, future_frames=2, num_commands=4)
+        >>> speed, steering = ensemble(torch.zeros(1, 8, 8, 8), torch.tensor([0]), torch.full((1, 1), 5.0),
+        ...                            torch.zeros(1, 1))
+        >>> speed.squeeze(-1).tolist()
+        [[5.0, 5.0]]
+    """
+
+    def __init__(self, in_channels: int, *, members: int = 1, **predictor) -> None:
+        super().__init__()
+        if members < 1:
+            raise ValueError(f"An ensemble has members >= 1, got {members}.")
+        self.members = nn.ModuleList(EgoControlPredictor(in_channels, **predictor) for _ in range(members))
+        self.familiarity = FamiliarityGate(in_channels)
+
+    def forward(self, z: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
+                steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        forecasts = [member(z, command, speed, steering) for member in self.members]
+        mean = tuple(torch.stack(values).mean(0) for values in zip(*forecasts))
+        if not self.familiarity.fitted:
+            return mean
+        weight = self.familiarity(z).reshape(*z.shape[:-3], 1, 1)
+        return tuple(last.unsqueeze(-2).to(m.dtype) + weight * (m - last.unsqueeze(-2).to(m.dtype))
+                     for m, last in zip(mean, (speed, steering)))

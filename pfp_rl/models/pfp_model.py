@@ -32,7 +32,7 @@ from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
 from pfp_rl.models.dynamics import Dynamics
-from pfp_rl.models.ego_motion import EgoControlPredictor
+from pfp_rl.models.ego_motion import EgoControlEnsemble
 from pfp_rl.models.flow_estimator import FlowEstimator
 from pfp_rl.models.future import FuturePredictor
 from pfp_rl.models.layers import Freezable
@@ -156,6 +156,17 @@ class PFPModel(TensorDictSequential):
         A deterministic model (``config.distribution.probabilistic=False``) always uses ``"none"``.
         """
         return PFPModel(self.config, self._parts, source)
+
+    def rebuilt(self, config: PFPConfig, *, fresh: tuple[str, ...]) -> PFPModel:
+        """A new model of ``config`` (this one's changed), in eval mode: the parts named in ``fresh`` newly
+        initialised, every other part's weights, and the perception's freezing, copied from this one."""
+        new = build_model(config, latent_source=self.latent_source)
+        for name, part in self._parts.items():
+            if name not in fresh:
+                new._parts[name].load_state_dict(part.state_dict())
+        if self.perception_frozen:
+            new.freeze_perception()
+        return new.eval()
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         check_model_input(tensordict, self.config, needs_future=self.latent_source == "future")
@@ -395,8 +406,8 @@ def build_parts(config: PFPConfig) -> dict[str, nn.Module]:
             parts["odometry"] = OdometryFlow(output_size=tuple(data.image_size), trainable=not dec.freeze_odometry)
         if dec.forecasts_ego_controls:
             ctl = config.control
-            parts["ego_controls"] = EgoControlPredictor(
-                c_d, future_frames=data.future_frames, num_commands=data.num_commands,
+            parts["ego_controls"] = EgoControlEnsemble(
+                c_d, members=dec.forecast_members, future_frames=data.future_frames, num_commands=data.num_commands,
                 speed_scale=ctl.speed_scale, steering_scale=ctl.steering_scale)
     ctl = config.control
     parts["control"] = ControlHead(c_d, num_commands=data.num_commands, conv_channels=ctl.conv_channels,

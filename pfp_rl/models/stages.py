@@ -14,7 +14,7 @@ from torchrl.modules import IndependentNormal
 
 from pfp_rl import keys
 from pfp_rl.models.control import ControlHead
-from pfp_rl.models.ego_motion import EgoControlPredictor
+from pfp_rl.models.ego_motion import EgoControlEnsemble
 from pfp_rl.models.future import FuturePredictor
 
 LatentSource = Literal["future", "present", "none"]
@@ -83,7 +83,7 @@ class PresentControl(nn.Module):
 
 
 class EgoControlForecast(nn.Module):
-    """The ego's controls over the next N_f frames (:class:`~pfp_rl.models.ego_motion.EgoControlPredictor`) from
+    """The ego's controls over the next N_f frames (:class:`~pfp_rl.models.ego_motion.EgoControlEnsemble`) from
     z_t, without a gradient path back into the dynamics, the present frame's command and the controls applied
     over the last frame (a dataset's frame t-1). With ``top_speed`` (m/s, ``decoder.forecast_top_speed``) the
     forecast's residuals on the last controls fade out linearly from ``top_speed`` to ``1.5 * top_speed``, where
@@ -94,7 +94,7 @@ class EgoControlForecast(nn.Module):
         [*, S'', 1] (S'' >= present_index) -> speed, steering [*, N_f, 1]
     """
 
-    def __init__(self, predictor: EgoControlPredictor, *, present_index: int, top_speed: float | None = None,
+    def __init__(self, predictor: EgoControlEnsemble, *, present_index: int, top_speed: float | None = None,
                  gain: float = 1.0) -> None:
         super().__init__()
         self.predictor, self.present_index, self.top_speed, self.gain = predictor, present_index, top_speed, gain

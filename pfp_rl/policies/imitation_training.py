@@ -56,16 +56,7 @@ class _PastFrames(torch.nn.Module):
 def with_new_control_head(model: PFPModel, **control) -> PFPModel:
     """A copy of ``model`` with a freshly initialised control head of ``config.control`` changed by
     ``control`` (e.g. ``pool_size=4``) and every other part's weights (and freezing) as in ``model``."""
-    from pfp_rl.models.pfp_model import build_model
-
-    config = model.config.replace(control=control)
-    new = build_model(config, latent_source=model.latent_source)
-    for name, part in model.parts.items():
-        if name != "control":
-            new.parts[name].load_state_dict(part.state_dict())
-    if model.perception_frozen:
-        new.freeze_perception()
-    return new.eval()
+    return model.rebuilt(model.config.replace(control=control), fresh=("control",))
 
 
 def imitation_loss(model: PFPModel) -> ConditionalImitationLoss:

@@ -1,5 +1,6 @@
 """Training: the loop (:mod:`~pfp_rl.training.loop`, with resume, time budget and DDP), perception
-pre-training (:mod:`~pfp_rl.training.pretrain`), torchrun helpers (:mod:`~pfp_rl.training.distributed`),
+pre-training (:mod:`~pfp_rl.training.pretrain`), the ego's control forecast fitted on a trained world model
+(:mod:`~pfp_rl.training.forecast_fit`), torchrun helpers (:mod:`~pfp_rl.training.distributed`),
 checkpoints (:mod:`~pfp_rl.training.checkpoint`) and opt-in ``torch.compile``
 (:mod:`~pfp_rl.training.compile`).
 
@@ -18,6 +19,9 @@ _EXPORTS: dict[str, str] = {
     "TrainResult": "pfp_rl.training.loop",
     "TrainingDiverged": "pfp_rl.training.loop",
     "pretrain_perception": "pfp_rl.training.pretrain",
+    "with_forecast": "pfp_rl.training.forecast_fit",
+    "encode_windows": "pfp_rl.training.forecast_fit",
+    "fit_ego_forecast": "pfp_rl.training.forecast_fit",
     "CheckpointError": "pfp_rl.training.checkpoint",
     "save_checkpoint": "pfp_rl.training.checkpoint",
     "load_checkpoint": "pfp_rl.training.checkpoint",

@@ -329,7 +329,7 @@ def test_a_forecasting_world_model_moves_the_view_along_its_forecast_as_the_mode
     model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, 0.5], [0.0, 0.0], [0.3, 0.0]]))
     n_f = config.data.future_frames
     with torch.no_grad():  # the forecast speeds up by 1 m/s per frame and steers a little
-        head = model.parts["ego_controls"]
+        head = model.parts["ego_controls"].members[0]
         head.residual.bias.copy_(torch.stack([torch.arange(1.0, n_f + 1) / head.scales[0],
                                               torch.full((n_f,), 0.05) / head.scales[1]], -1).flatten())
     env = PFPWorldModelEnv(model)

@@ -6,7 +6,7 @@ import torch
 from pfp_rl import keys
 from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.synthetic import random_batch
-from pfp_rl.models.ego_motion import EgoControlPredictor
+from pfp_rl.models.ego_motion import EgoControlEnsemble, EgoControlPredictor
 from pfp_rl.models.pfp_model import build_model
 from pfp_rl.objectives import PFPLoss
 from pfp_rl.objectives.terms import ego_control_loss
@@ -64,7 +64,7 @@ def test_at_step_zero_the_forecasting_model_predicts_exactly_what_the_last_contr
 
 def test_each_future_frame_moves_along_its_own_forecast_control():
     model, config = _model("predicted")
-    head = model.parts["ego_controls"]
+    head = model.parts["ego_controls"].members[0]
     n_f = config.data.future_frames
     with torch.no_grad():  # forecast: +1 m/s per frame, then straight: the frames' flows grow by 0.3 px each
         head.residual.bias.copy_(torch.stack([torch.arange(1, n_f + 1) / head.scales[0], torch.zeros(n_f)], -1).flatten())
@@ -81,7 +81,7 @@ def test_each_future_frame_moves_along_its_own_forecast_control():
 def test_the_forecast_reads_nothing_after_the_present():
     model, config = _model("predicted")
     with torch.no_grad():
-        model.parts["ego_controls"].residual.weight.normal_()
+        model.parts["ego_controls"].members[0].residual.weight.normal_()
     batch = _batch(config)
     later = batch.clone()
     p = config.data.present_index
@@ -134,9 +134,9 @@ def test_the_pfp_loss_trains_the_forecast_on_the_future_controls_and_nothing_els
 def _model_forecasting_a_constant_step():
     """A ``"predicted"`` model whose forecast is the last controls + 1 m/s and + 0.1 rad at every frame."""
     model, config = _model("predicted")
+    head = model.parts["ego_controls"].members[0]
     with torch.no_grad():
-        model.parts["ego_controls"].residual.bias.copy_((torch.tensor([1.0, 0.1]) / model.parts["ego_controls"].scales)
-                                                        .repeat(config.data.future_frames))
+        head.residual.bias.copy_((torch.tensor([1.0, 0.1]) / head.scales).repeat(config.data.future_frames))
     return model, config
 
 
@@ -180,3 +180,25 @@ def test_the_forecast_gain_shrinks_the_residuals_toward_the_last_controls():
 def test_predicted_controls_need_the_odometry():
     with pytest.raises(ValueError, match="odometry_controls='predicted' forecasts the controls the odometry reads"):
         PFPConfig.preset("debug").replace(decoder={"odometry_controls": "predicted"})
+
+
+def test_the_ensemble_averages_its_members_and_its_gate_falls_back_to_the_last_controls():
+    torch.manual_seed(0)
+    ensemble = EgoControlEnsemble(8, members=3, future_frames=4, num_commands=4, speed_scale=2.6, steering_scale=0.2)
+    with torch.no_grad():
+        for member in ensemble.members:
+            member.residual.weight.normal_()
+    z, command = torch.randn(2, 8, 8, 8), torch.tensor([1, 3])
+    speed, steering = torch.tensor([[7.0], [3.0]]), torch.tensor([[-0.2], [0.1]])
+    members = [member(z, command, speed, steering) for member in ensemble.members]
+    mean = [torch.stack([m[i] for m in members]).mean(0) for i in range(2)]
+    out = ensemble(z, command, speed, steering)
+    assert all(torch.equal(a, b) for a, b in zip(out, mean))  # unfitted gate: open
+    single = EgoControlEnsemble(8, members=1, future_frames=4, num_commands=4)
+    assert all(torch.equal(a, b) for a, b in zip(single(z, command, speed, steering),
+                                                  single.members[0](z, command, speed, steering)))
+    ensemble.familiarity.fit(torch.randn(64, 8, 8, 8) * 0.01)  # z, far from these windows: gate closed for both
+    gated = ensemble(z, command, speed, steering)
+    assert torch.equal(gated[0][..., 0], speed.expand(-1, 4)) and torch.equal(gated[1][..., 0], steering.expand(-1, 4))
+    ensemble.familiarity.fit(z.repeat(16, 1, 1, 1) + 0.001 * torch.randn(32, 8, 8, 8))  # z itself: open
+    assert all(torch.allclose(a, b) for a, b in zip(ensemble(z, command, speed, steering), mean))
