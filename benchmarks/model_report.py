@@ -104,6 +104,7 @@ def main() -> int:
     parser.add_argument("--sequences", type=int, default=64)
     parser.add_argument("--out", default="docs/MODEL.md")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--seed", type=int, default=1234, help="the latent draws of each set (as pfp-rl eval's --seed)")
     args = parser.parse_args()
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # before the minutes of evaluation, not after
     torch.set_num_threads(args.threads)
@@ -119,6 +120,7 @@ def main() -> int:
         # unseen scales too: what a camera the model never saw costs is part of the report
         batches = fixed_batches([folder], model.config, sequences=args.sequences, batch_size=16, check_scale=False)
         windows[scenario] = batches
+        torch.manual_seed(args.seed)  # the same draws whatever building the model drew before
         report = evaluate(model, batches, num_samples=4)
         diversity = {k: sum(sample_diversity(model, b)[k] * b.shape[0] for b in batches) / report["sequences"]
                      for k in ("sample_diversity", "present_entropy")}

@@ -75,13 +75,16 @@ class EgoControlPredictor(nn.Module):
         self.dense = nn.Sequential(nn.Linear(channels * pool_size ** 2 + num_commands + 2, hidden), nn.ReLU(),
                                    nn.Linear(hidden, hidden), nn.ReLU())
         self.residual = nn.Linear(hidden, 2 * future_frames)
-        self.reset_parameters()
+        self._zero_residual()
 
     def reset_parameters(self) -> None:
         """Fresh weights from torch's global generator, the last layer zero: the forecast is the last controls."""
         for layer in (*self.encoder, *self.dense):
             if hasattr(layer, "reset_parameters"):
                 layer.reset_parameters()
+        self._zero_residual()
+
+    def _zero_residual(self) -> None:
         nn.init.zeros_(self.residual.weight)
         nn.init.zeros_(self.residual.bias)
 
