@@ -54,12 +54,14 @@ def run(args: argparse.Namespace) -> int:
 
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.training.checkpoint import load_model, save_checkpoint
-    from pfp_rl.training.forecast_fit import encode_windows, fit_ego_forecast, forecast_loss, with_forecast
+    from pfp_rl.training.forecast_fit import (check_forecastable, encode_windows, fit_ego_forecast, forecast_loss,
+                                              with_forecast)
 
     apply_threads(args.threads)
     out = writable_folder(args.out, "--out")
     checkpoint = checkpoint_or_default(args.checkpoint)
     world = load_model(checkpoint)
+    check_forecastable(world)  # before minutes of encoding
     progress = not args.no_progress
     windows = encode_windows(world, args.data, windows=args.windows, seed=args.seed, progress=progress)
     top_speed = (None if args.top_speed == "none" else args.top_speed if args.top_speed is not None

@@ -27,7 +27,8 @@ from pfp_rl.data.sources import Paths, fixed_batches
 from pfp_rl.models.pfp_model import PFPModel
 from pfp_rl.objectives.terms import ego_control_loss
 
-__all__ = ["ForecastFitResult", "encode_windows", "fit_ego_forecast", "forecast_loss", "with_forecast"]
+__all__ = ["ForecastFitResult", "check_forecastable", "encode_windows", "fit_ego_forecast", "forecast_loss",
+           "with_forecast"]
 
 
 @dataclass
@@ -43,17 +44,21 @@ class ForecastFitResult:
     gate: dict[str, float] = field(default_factory=dict)
 
 
+def check_forecastable(model: PFPModel) -> None:
+    """Raise a ValueError unless ``model``'s odometry reads the last applied controls or a forecast of them."""
+    decoder = model.config.decoder
+    if not decoder.odometry or decoder.odometry_controls == "next":
+        raise ValueError(f"A forecast replaces the last applied controls the odometry reads; this model has "
+                         f"decoder.odometry={decoder.odometry}, odometry_controls={decoder.odometry_controls!r}. Use a "
+                         f"model trained with odometry_controls='last' (the cpu preset) or 'predicted'.")
+
+
 def with_forecast(model: PFPModel, *, members: int = 1, top_speed: float | None = None) -> PFPModel:
     """A copy of ``model`` whose odometry reads an unfitted forecast of ``members`` predictors
     (``decoder.odometry_controls="predicted"``, ``decoder.forecast_top_speed=top_speed``), every other part's weights
     (and freezing) as in ``model``. Unfitted, the forecast is the last applied controls: the copy predicts what
     ``model`` predicts when it reads those (``"last"``)."""
-    decoder = model.config.decoder
-    if not decoder.odometry or decoder.odometry_controls == "next":
-        raise ValueError(f"with_forecast replaces the last applied controls the odometry reads by a forecast of them; "
-                         f"this model has decoder.odometry={decoder.odometry}, odometry_controls="
-                         f"{decoder.odometry_controls!r}. Use a model trained with odometry_controls='last' (the cpu "
-                         f"preset) or 'predicted'.")
+    check_forecastable(model)
     config = model.config.replace(decoder={"odometry_controls": "predicted", "forecast_members": members,
                                            "forecast_top_speed": top_speed})
     return model.rebuilt(config, fresh=("ego_controls",))

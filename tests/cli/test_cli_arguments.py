@@ -29,6 +29,8 @@ def test_argument_types_by_hand():
     (["demo", "--train-minutes", "-5"], "--train-minutes"),
     (["drive", "--policy", "expert", "--max-steps", "0"], "--max-steps"),
     (["imitate", "--data", "d", "--out", "o", "--lr", "0"], "--lr"),
+    (["fit-forecast", "--data", "d", "--out", "o", "--members", "0"], "--members"),
+    (["fit-forecast", "--data", "d", "--out", "o", "--top-speed", "-3"], "--top-speed"),
 ])
 def test_impossible_sizes_exit_2_naming_the_option(argv, option, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -44,6 +46,7 @@ def test_impossible_sizes_exit_2_naming_the_option(argv, option, capsys):
     ["demo", "--out", "FILE"],
     ["drive", "--policy", "expert", "--video", "FILE"],
     ["collect", "--scenario", "highway", "--episodes", "1", "--out", "FILE"],
+    ["fit-forecast", "--checkpoint", "pfp_rl/assets/cpu.pt", "--data", "d", "--out", "FILE"],
 ])
 def test_an_out_that_is_a_file_exits_2_before_any_work(argv, tmp_path, capsys):
     # issue 14: these gave tracebacks, some after all the work

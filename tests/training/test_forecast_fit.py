@@ -113,3 +113,11 @@ def test_cli_fit_forecast_writes_a_model_that_forecasts(tiny_intersection, tmp_p
     assert model.config.decoder.forecast_members == 2 and model.parts["ego_controls"].familiarity.fitted
     assert model.config.decoder.forecast_top_speed == summary["top_speed"] > 0
     assert "against the last controls'" in proc.stdout
+
+
+def test_cli_fit_forecast_refuses_a_model_that_reads_the_next_controls(tiny_intersection, tmp_path, run_cli):
+    checkpoint = save_checkpoint(tmp_path / "next.pt", rng=False,
+                                 model=_world_model(CFG.replace(decoder={"odometry_controls": "next"})))
+    proc = run_cli("fit-forecast", "--checkpoint", checkpoint, "--data", tiny_intersection, "--out", tmp_path / "run")
+    assert proc.returncode == 2 and "odometry_controls='next'" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run" / "checkpoints").exists()
