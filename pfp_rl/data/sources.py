@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import torch
 from tensordict import TensorDictBase
@@ -21,7 +21,8 @@ from tensordict import TensorDictBase
 from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 
-__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches", "camera_scale", "with_camera_scale"]
+__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches", "iter_fixed_batches", "camera_scale",
+           "with_camera_scale"]
 
 Paths = str | os.PathLike | Sequence[str | os.PathLike]
 
@@ -159,19 +160,30 @@ def fixed_batches(paths: Paths | list[Dataset], config: PFPConfig, *, sequences:
                   seed: int = 1234, balanced: bool = False, check_scale: bool = True) -> list[TensorDictBase]:
     """A reproducible list of ``ceil(sequences / batch_size)`` evaluation batches (uniform windows);
     ``check_scale`` as in :func:`check_dataset`."""
+    return list(iter_fixed_batches(paths, config, sequences=sequences, batch_size=batch_size, seed=seed,
+                                   balanced=balanced, check_scale=check_scale))
+
+
+def iter_fixed_batches(paths: Paths | list[Dataset], config: PFPConfig, *, sequences: int, batch_size: int,
+                       seed: int = 1234, balanced: bool = False, check_scale: bool = True) -> Iterator[TensorDictBase]:
+    """:func:`fixed_batches` one batch at a time, the same batches, without holding them all (8192 windows of
+    the ``cpu`` preset are 12.6 GB). Torch's global RNG is the caller's between batches."""
     datasets = paths if isinstance(paths, list) and paths and isinstance(paths[0], Dataset) else \
         open_datasets(paths, config, check_scale=check_scale)  # type: ignore[arg-type]
     source = SequenceSampler(datasets, sequence_length=config.data.sequence_length, batch_size=batch_size,
                              present_index=config.data.present_index, balanced=balanced)
-    state = torch.get_rng_state()
+    outer = torch.get_rng_state()
     torch.manual_seed(seed)
-    try:
-        batches = []
-        remaining = sequences
-        while remaining > 0:
+    inner = torch.get_rng_state()
+    torch.set_rng_state(outer)
+    remaining = sequences
+    while remaining > 0:
+        outer = torch.get_rng_state()
+        torch.set_rng_state(inner)
+        try:
             batch = source()
-            batches.append(batch[: min(remaining, batch_size)])
-            remaining -= batch_size
-    finally:
-        torch.set_rng_state(state)
-    return batches
+        finally:
+            inner = torch.get_rng_state()
+            torch.set_rng_state(outer)
+        yield batch[: min(remaining, batch_size)]
+        remaining -= batch_size

@@ -16,6 +16,7 @@ Shapes (:func:`encode_windows`):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -23,7 +24,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
-from pfp_rl.data.sources import Paths, fixed_batches
+from pfp_rl.data.sources import Paths, iter_fixed_batches
 from pfp_rl.models.pfp_model import PFPModel
 from pfp_rl.objectives.terms import ego_control_loss
 
@@ -67,16 +68,18 @@ def with_forecast(model: PFPModel, *, members: int = 1, top_speed: float | None 
 @torch.no_grad()
 def encode_windows(model: PFPModel, data: Paths, *, windows: int, seed: int = 0, batch_size: int = 64,
                    progress: bool = True) -> TensorDict:
-    """z_t and the controls of ``windows`` fixed windows of ``data`` (uniform, drawn with ``seed``), the model's
-    perception and dynamics run once on each window's T past frames (see the module's shapes)."""
+    """z_t and the controls of ``windows`` fixed windows of ``data`` (uniform, drawn with ``seed``: those of
+    :func:`~pfp_rl.data.sources.fixed_batches`), the model's perception and dynamics run once on each window's T past
+    frames, one batch in memory at a time (see the module's shapes)."""
     cfg = model.config.data
     t, p, n_f = cfg.past_frames, cfg.present_index, cfg.future_frames
     if p < 1:
         raise ValueError("The forecast reads the controls applied over the last frame: data.past_frames >= 2.")
     model.eval()
     parts = []
-    for batch in tqdm(fixed_batches(data, model.config, sequences=windows, batch_size=batch_size, seed=seed),
-                      desc="encode windows", unit="batch", disable=not progress):
+    batches = iter_fixed_batches(data, model.config, sequences=windows, batch_size=batch_size, seed=seed)
+    for batch in tqdm(batches, total=math.ceil(windows / batch_size), desc="encode windows", unit="batch",
+                      disable=not progress):
         context = TensorDict({k: batch.get(k)[:, :t] for k in (keys.PIXELS, keys.COMMAND, keys.SPEED, keys.STEERING)},
                              batch_size=batch.batch_size)
         encoded = model.encode_context(context)

@@ -358,3 +358,22 @@ def test_the_storage_forgets_rows_written_after_the_last_manifest_only(tmp_path)
     assert len(storage) == 3
     with pytest.raises(ValueError, match="holds 3 rows, not the 4 expected"):
         storage.forget_after(4)
+
+
+def test_streamed_fixed_batches_are_the_listed_ones_and_leave_the_callers_rng_alone(tiny_intersection):
+    from pfp_rl.config.pfp_config import PFPConfig
+    from pfp_rl.data.sources import fixed_batches, iter_fixed_batches
+
+    config = PFPConfig.preset("debug")
+    listed = fixed_batches([tiny_intersection], config, sequences=7, batch_size=3, seed=5)
+    torch.manual_seed(0)
+    alone = torch.rand(3)
+    torch.manual_seed(0)
+    streamed, interleaved = [], []
+    for batch in iter_fixed_batches([tiny_intersection], config, sequences=7, batch_size=3, seed=5):
+        streamed.append(batch)
+        interleaved.append(torch.rand(1))  # the caller draws between batches
+    assert torch.equal(torch.cat(interleaved), alone)  # its draws are those it makes alone
+    assert [b.batch_size[0] for b in streamed] == [3, 3, 1]
+    for a, b in zip(listed, streamed, strict=True):
+        assert torch.equal(a.get("index"), b.get("index")) and torch.equal(a.get(keys.PIXELS), b.get(keys.PIXELS))
