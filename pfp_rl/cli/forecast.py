@@ -16,7 +16,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from pfp_rl.cli.arguments import add_threads_argument, apply_threads, positive_float, positive_int, writable_folder
+from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, positive_float, positive_int,
+                                  writable_folder)
 
 
 def _top_speed(text: str) -> float | str:
@@ -44,6 +45,7 @@ def add_parser(subparsers) -> None:
                    help="decoder.forecast_top_speed (default: the encoded windows' 99th percentile of speed; none: "
                         "no limit)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default=None, help="cpu, cuda, ... (default: cuda if available)")
     add_threads_argument(p)
     p.add_argument("--no-progress", action="store_true", help="hide the progress bars")
     p.set_defaults(func=run)
@@ -57,16 +59,19 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.training.forecast_fit import (check_forecastable, encode_windows, fit_ego_forecast, forecast_loss,
                                               with_forecast)
 
+    from pfp_rl.training.distributed import default_device
+
     apply_threads(args.threads)
+    device = checked_device(args.device) or default_device()
     out = writable_folder(args.out, "--out")
     checkpoint = checkpoint_or_default(args.checkpoint)
-    world = load_model(checkpoint)
+    world = load_model(checkpoint, device=device)
     check_forecastable(world)  # before minutes of encoding
     progress = not args.no_progress
     windows = encode_windows(world, args.data, windows=args.windows, seed=args.seed, progress=progress)
     top_speed = (None if args.top_speed == "none" else args.top_speed if args.top_speed is not None
                  else round(float(torch.quantile(windows.get("speed").flatten(), 0.99)), 2))
-    model = with_forecast(world, members=args.members, top_speed=top_speed)
+    model = with_forecast(world, members=args.members, top_speed=top_speed).to(device)
     result = fit_ego_forecast(model, windows, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                               weight_decay=args.weight_decay, feature_noise=args.feature_noise, seed=args.seed,
                               progress=progress)
@@ -82,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
                                        "forecast": float(forecast_loss(model.parts["ego_controls"], heldout, **scales))}
         held = (f"; held-out {summary['heldout_loss']['forecast']:.3f} against the last controls' "
                 f"{summary['heldout_loss']['last_controls']:.3f}")
-    path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model, step=args.steps, rng=False,
+    path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model.cpu(), step=args.steps, rng=False,
                            extra={"perception_frozen": model.perception_frozen, "forecast_from": str(checkpoint)})
     summary["checkpoint"] = str(path)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -70,22 +70,24 @@ def encode_windows(model: PFPModel, data: Paths, *, windows: int, seed: int = 0,
                    progress: bool = True) -> TensorDict:
     """z_t and the controls of ``windows`` fixed windows of ``data`` (uniform, drawn with ``seed``: those of
     :func:`~pfp_rl.data.sources.fixed_batches`), the model's perception and dynamics run once on each window's T past
-    frames, one batch in memory at a time (see the module's shapes)."""
+    frames, one batch in memory at a time, on the model's device; the windows are kept on the CPU (see the
+    module's shapes)."""
     cfg = model.config.data
     t, p, n_f = cfg.past_frames, cfg.present_index, cfg.future_frames
     if p < 1:
         raise ValueError("The forecast reads the controls applied over the last frame: data.past_frames >= 2.")
     model.eval()
+    device = next(model.parameters()).device
     parts = []
     batches = iter_fixed_batches(data, model.config, sequences=windows, batch_size=batch_size, seed=seed)
     for batch in tqdm(batches, total=math.ceil(windows / batch_size), desc="encode windows", unit="batch",
                       disable=not progress):
         context = TensorDict({k: batch.get(k)[:, :t] for k in (keys.PIXELS, keys.COMMAND, keys.SPEED, keys.STEERING)},
                              batch_size=batch.batch_size)
-        encoded = model.encode_context(context)
+        encoded = model.encode_context(context.to(device))
         speed, steering = batch.get(keys.SPEED), batch.get(keys.STEERING)
         parts.append(TensorDict({
-            "dynamics": encoded.get(keys.DYNAMICS)[:, p], "command": batch.get(keys.COMMAND)[:, p],
+            "dynamics": encoded.get(keys.DYNAMICS)[:, p].cpu(), "command": batch.get(keys.COMMAND)[:, p],
             "speed": speed[:, p - 1], "steering": steering[:, p - 1],
             "future_speed": speed[:, p : p + n_f], "future_steering": steering[:, p : p + n_f],
         }, batch_size=batch.batch_size))
@@ -96,6 +98,8 @@ def forecast_loss(forecaster: torch.nn.Module, windows: TensorDict, *, speed_sca
                   steering_scale: float) -> torch.Tensor:
     """The batch mean of :func:`~pfp_rl.objectives.terms.ego_control_loss` of ``forecaster`` (a predictor or the
     ensemble) on encoded windows; ``forecaster=None`` scores the last applied controls held."""
+    if forecaster is not None:
+        windows = windows.to(next(forecaster.parameters()).device)
     if forecaster is None:
         n_f = windows.get("future_speed").shape[-2]
         forecast = [windows.get(k).unsqueeze(-2).expand(-1, n_f, -1) for k in ("speed", "steering")]
@@ -139,7 +143,7 @@ def fit_ego_forecast(model: PFPModel, windows: TensorDict, *, steps: int = 3000,
                    disable=not progress)
         for _ in bar:
             batch = windows[rows[torch.randint(0, n, (batch_size,), generator=generator)]].clone()
-            if feature_noise > 0:
+            if feature_noise > 0:  # drawn on the CPU: the same fit on any device
                 z = batch.get("dynamics")
                 batch.set("dynamics", z + feature_noise * torch.randn(z.shape, generator=generator, dtype=z.dtype))
             loss = forecast_loss(member, batch, **scales)
@@ -152,7 +156,8 @@ def fit_ego_forecast(model: PFPModel, windows: TensorDict, *, steps: int = 3000,
         member.eval()
         result.member_loss_start.append(sum(losses[:tenth]) / tenth)
         result.member_loss_end.append(sum(losses[-tenth:]) / tenth)
-    result.gate = ensemble.familiarity.fit(windows.get("dynamics"), full_quantile=full_quantile,
+    result.gate = ensemble.familiarity.fit(windows.get("dynamics").to(ensemble.familiarity.mean.device),
+                                           full_quantile=full_quantile,
                                            none_quantile=none_quantile)
     model.eval()
     return result
