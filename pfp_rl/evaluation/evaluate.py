@@ -141,7 +141,9 @@ def evaluate(
     baselines = {name: fn for name, fn in BASELINES.items() if name != "constant_motion" or t >= 1}
     methods = {name: _Accumulator() for name in (*baselines, "sample", "mean_latent", best_name)}
     ddm: list[torch.Tensor] = []
-    seg_targets, entropies, controls, ego = [], [], [], []
+    seg_targets, entropies, controls, ego, familiarity = [], [], [], [], []
+    gate = getattr(model.parts.get("ego_controls"), "familiarity", None)
+    gate = gate if gate is not None and gate.fitted else None
     sequences = 0
     for batch in batches:
         batch = batch.to(device)
@@ -170,6 +172,8 @@ def evaluate(
         controls.append(_controls(sampled, batch, present_index=t, control_horizon=n_c))
         if keys.EGO_SPEED in sampled.keys(include_nested=True):
             ego.append(_ego_forecast(sampled, batch, present_index=t, future_frames=n_f))
+            if gate is not None:
+                familiarity.append(gate(sampled.get(keys.DYNAMICS)[0][:, t]).cpu())
     if sequences == 0:
         raise ValueError("evaluate() got no batches; pass a non-empty iterable of held-out sequences.")
 
@@ -201,8 +205,17 @@ def evaluate(
         "diversity": diversity,
         "control": control,
         "present_entropy": None if entropy is None else {"mean": float(entropy.mean()), "std": float(entropy.std())},
-        "ego_forecast": _ego_forecast_mae(ego) if ego else None,
+        "ego_forecast": ({**_ego_forecast_mae(ego), "familiarity": _familiarity(familiarity)} if ego else None),
     }
+
+
+def _familiarity(weights: list[torch.Tensor]) -> dict[str, float] | None:
+    """The forecast's familiarity gate over the windows (:class:`~pfp_rl.models.familiarity.FamiliarityGate`): its
+    mean weight and the shares of windows where it is fully open (1) and closed (0); None without a fitted gate."""
+    if not weights:
+        return None
+    w = torch.cat(weights)
+    return {"mean": float(w.mean()), "open": float((w == 1).float().mean()), "closed": float((w == 0).float().mean())}
 
 
 def _ego_forecast(sampled: TensorDictBase, batch: TensorDictBase, *, present_index: int, future_frames: int
@@ -385,6 +398,11 @@ def format_markdown(report: dict, *, per_horizon: bool = True) -> str:
                  _fmt(ego["speed"][i]), _fmt(ego["last_speed"][i])] for i in range(len(ego["speed"]))]
         lines += ["", "## The ego's forecast controls, MAE (↓): the forecast against the last applied ones held", "",
                   markdown_table(["Frame", "Steering (rad)", "last (rad)", "Speed (m/s)", "last (m/s)"], rows)]
+        gate = ego.get("familiarity")
+        if gate:
+            lines += ["", f"The familiarity gate lets the forecast apply with a mean weight of {gate['mean']:.2f}: in "
+                          f"full on {gate['open']:.0%} of the windows, not at all (the last controls) on "
+                          f"{gate['closed']:.0%} (before the speed limit's fade)."]
     if per_horizon:
         rows = [[f"{h} ({h / rate:.1f} s)", _method_label(n), *table1_cells(perception[n], j)]
                 for j, h in enumerate(report["horizons"]) for n in report["methods"]]

@@ -180,3 +180,20 @@ def test_the_report_says_which_controls_the_model_reads(controls, says):
     cfg = CFG.replace(decoder=odometry)
     report = evaluate(build_model(cfg), [random_batch(cfg, 2)], num_samples=2)
     assert report["odometry_controls"] == controls and says in format_markdown(report)
+
+
+def test_the_report_says_how_far_the_familiarity_gate_lets_the_forecast_apply():
+    cfg = CFG.replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                               "odometry_controls": "predicted"})
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    batches = [random_batch(cfg, 2, seed=s) for s in range(2)]
+    assert evaluate(model, batches, num_samples=2)["ego_forecast"]["familiarity"] is None  # not fitted: no gate
+    gate = model.parts["ego_controls"].familiarity
+    gate.fit(torch.randn(64, cfg.dynamics.out_channels, 8, 8) * 1e-3)  # windows unlike these: closed on all
+    report = evaluate(model, batches, num_samples=2)
+    assert report["ego_forecast"]["familiarity"] == {"mean": 0.0, "open": 0.0, "closed": 1.0}
+    assert "in full on 0% of the windows, not at all (the last controls) on 100%" in format_markdown(report)
+    gate.full_below.fill_(1e12)
+    gate.none_above.fill_(2e12)  # every window familiar
+    assert evaluate(model, batches, num_samples=2)["ego_forecast"]["familiarity"]["open"] == 1.0
