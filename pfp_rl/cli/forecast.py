@@ -56,10 +56,9 @@ def run(args: argparse.Namespace) -> int:
 
     from pfp_rl.cli.defaults import checkpoint_or_default
     from pfp_rl.training.checkpoint import load_model, save_checkpoint
+    from pfp_rl.training.distributed import default_device
     from pfp_rl.training.forecast_fit import (check_forecastable, encode_windows, fit_ego_forecast, forecast_loss,
                                               with_forecast)
-
-    from pfp_rl.training.distributed import default_device
 
     apply_threads(args.threads)
     device = checked_device(args.device) or default_device()
@@ -69,8 +68,10 @@ def run(args: argparse.Namespace) -> int:
     check_forecastable(world)  # before minutes of encoding
     progress = not args.no_progress
     windows = encode_windows(world, args.data, windows=args.windows, seed=args.seed, progress=progress)
-    top_speed = (None if args.top_speed == "none" else args.top_speed if args.top_speed is not None
-                 else round(float(torch.quantile(windows.get("speed").flatten(), 0.99)), 2))
+    if args.top_speed is None:  # the fastest the fitted windows go, bar the top percent
+        top_speed = round(float(torch.quantile(windows.get("speed").flatten(), 0.99)), 2)
+    else:
+        top_speed = None if args.top_speed == "none" else args.top_speed
     model = with_forecast(world, members=args.members, top_speed=top_speed).to(device)
     result = fit_ego_forecast(model, windows, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
                               weight_decay=args.weight_decay, feature_noise=args.feature_noise, seed=args.seed,

@@ -134,5 +134,5 @@ class EgoControlEnsemble(nn.Module):
         if not self.familiarity.fitted:
             return mean
         weight = self.familiarity(z).reshape(*z.shape[:-3], 1, 1)
-        return tuple(last.unsqueeze(-2).to(m.dtype) + weight * (m - last.unsqueeze(-2).to(m.dtype))
-                     for m, last in zip(mean, (speed, steering)))
+        lasts = (x.unsqueeze(-2).to(m.dtype) for x, m in zip((speed, steering), mean))
+        return tuple(last + weight * (m - last) for m, last in zip(mean, lasts))

@@ -63,10 +63,10 @@ class FamiliarityGate(nn.Module):
             ridge: float = 1e-4) -> dict[str, float]:
         """Fit the Gaussian of the channel means of ``z`` [N, C, h, w] (N > C) and the two thresholds on their own
         distances; ``ridge`` (a share of the mean variance) keeps the covariance invertible. Returns both."""
-        n, c = z.shape[0], z.shape[-3]
-        if z.ndim != 4 or n <= c:
-            raise ValueError(f"FamiliarityGate.fit needs windows z [N, C, h, w] with N > C = {c} to estimate a "
-                             f"covariance; got {tuple(z.shape)}. Encode more windows.")
+        c = self.mean.shape[0]
+        if z.ndim != 4 or z.shape[1] != c or z.shape[0] <= c:
+            raise ValueError(f"FamiliarityGate.fit needs windows z [N, C, h, w] of its {c} channels with N > C = {c} "
+                             f"to estimate a covariance; got {tuple(z.shape)}. Encode more windows.")
         if not 0.0 < full_quantile < none_quantile <= 1.0:
             raise ValueError(f"The gate is full below the full_quantile of the fitted windows' distances and closed "
                              f"above the none_quantile: 0 < full_quantile < none_quantile <= 1; got {full_quantile} "

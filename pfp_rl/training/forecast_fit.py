@@ -98,12 +98,11 @@ def forecast_loss(forecaster: torch.nn.Module, windows: TensorDict, *, speed_sca
                   steering_scale: float) -> torch.Tensor:
     """The batch mean of :func:`~pfp_rl.objectives.terms.ego_control_loss` of ``forecaster`` (a predictor or the
     ensemble) on encoded windows; ``forecaster=None`` scores the last applied controls held."""
-    if forecaster is not None:
-        windows = windows.to(next(forecaster.parameters()).device)
     if forecaster is None:
         n_f = windows.get("future_speed").shape[-2]
         forecast = [windows.get(k).unsqueeze(-2).expand(-1, n_f, -1) for k in ("speed", "steering")]
     else:
+        windows = windows.to(next(forecaster.parameters()).device)
         forecast = forecaster(windows.get("dynamics"), windows.get("command"), windows.get("speed"),
                               windows.get("steering"))
     return ego_control_loss(*forecast, windows.get("future_speed"), windows.get("future_steering"),
@@ -157,7 +156,6 @@ def fit_ego_forecast(model: PFPModel, windows: TensorDict, *, steps: int = 3000,
         result.member_loss_start.append(sum(losses[:tenth]) / tenth)
         result.member_loss_end.append(sum(losses[-tenth:]) / tenth)
     result.gate = ensemble.familiarity.fit(windows.get("dynamics").to(ensemble.familiarity.mean.device),
-                                           full_quantile=full_quantile,
-                                           none_quantile=none_quantile)
+                                           full_quantile=full_quantile, none_quantile=none_quantile)
     model.eval()
     return result
