@@ -14,7 +14,6 @@ Example:
 from __future__ import annotations
 
 import argparse
-import json
 
 from pfp_rl.cli.arguments import (add_threads_argument, apply_threads, checked_device, positive_float, positive_int,
                                   writable_folder)
@@ -52,47 +51,18 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
     from pfp_rl.cli.defaults import checkpoint_or_default
-    from pfp_rl.training.checkpoint import load_model, save_checkpoint
     from pfp_rl.training.distributed import default_device
-    from pfp_rl.training.forecast_fit import (check_forecastable, encode_windows, fit_ego_forecast, forecast_loss,
-                                              with_forecast)
+    from pfp_rl.training.forecast_run import ForecastFitSettings, describe_fit, fit_forecast_run
 
     apply_threads(args.threads)
     device = checked_device(args.device) or default_device()
     out = writable_folder(args.out, "--out")
-    checkpoint = checkpoint_or_default(args.checkpoint)
-    world = load_model(checkpoint, device=device)
-    check_forecastable(world)  # before minutes of encoding
-    progress = not args.no_progress
-    windows = encode_windows(world, args.data, windows=args.windows, seed=args.seed, progress=progress)
-    if args.top_speed is None:  # the fastest the fitted windows go, bar the top percent
-        top_speed = round(float(torch.quantile(windows.get("speed").flatten(), 0.99)), 2)
-    else:
-        top_speed = None if args.top_speed == "none" else args.top_speed
-    model = with_forecast(world, members=args.members, top_speed=top_speed).to(device)
-    result = fit_ego_forecast(model, windows, steps=args.steps, batch_size=args.batch_size, lr=args.lr,
-                              weight_decay=args.weight_decay, feature_noise=args.feature_noise, seed=args.seed,
-                              progress=progress)
-    summary = {"started_from": str(checkpoint), "data": list(args.data), "top_speed": top_speed,
-               **{k: getattr(result, k) for k in ("steps", "windows", "last_controls_loss", "member_loss_start",
-                                                  "member_loss_end", "gate")}}
-    held = ""
-    if args.eval_data:
-        heldout = encode_windows(world, args.eval_data, windows=256, seed=1234, progress=False)
-        scales = dict(speed_scale=model.config.control.speed_scale, steering_scale=model.config.control.steering_scale)
-        with torch.no_grad():
-            summary["heldout_loss"] = {"last_controls": float(forecast_loss(None, heldout, **scales)),
-                                       "forecast": float(forecast_loss(model.parts["ego_controls"], heldout, **scales))}
-        held = (f"; held-out {summary['heldout_loss']['forecast']:.3f} against the last controls' "
-                f"{summary['heldout_loss']['last_controls']:.3f}")
-    path = save_checkpoint(out / "checkpoints" / "latest.pt", model=model.cpu(), step=args.steps, rng=False,
-                           extra={"perception_frozen": model.perception_frozen, "forecast_from": str(checkpoint)})
-    summary["checkpoint"] = str(path)
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    print(f"forecast loss {sum(result.member_loss_end) / len(result.member_loss_end):.3f} on the fitted windows "
-          f"against the last controls' {result.last_controls_loss:.3f}{held}; gate full below a distance of "
-          f"{result.gate['full_below']:.0f}, closed above {result.gate['none_above']:.0f}; wrote {path}")
+    top_speed = "data" if args.top_speed is None else None if args.top_speed == "none" else args.top_speed
+    settings = ForecastFitSettings(members=args.members, windows=args.windows, steps=args.steps,
+                                   batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                                   feature_noise=args.feature_noise, top_speed=top_speed, seed=args.seed)
+    summary = fit_forecast_run(checkpoint_or_default(args.checkpoint), args.data, out, settings=settings,
+                               eval_data=args.eval_data, device=device, progress=not args.no_progress)
+    print(describe_fit(summary))
     return 0

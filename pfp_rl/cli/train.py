@@ -4,6 +4,7 @@ Examples:
     pfp-rl train --data data/intersection data/roundabout --eval-data data/test --preset cpu --out runs/cpu
     pfp-rl train ... --out runs/cpu --resume                        # continue where it stopped
     pfp-rl train ... --set dynamics.model=static --out runs/static  # the paper's Static baseline
+    pfp-rl train ... --time-budget 60 --fit-forecast --out runs/cpu  # the shipped recipe: OUT/forecast/ after 55 min
     torchrun --nproc_per_node 2 -m pfp_rl.cli.train --data ... --out runs/ddp   # one process per rank
 """
 from __future__ import annotations
@@ -134,6 +135,17 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-sequences", type=positive_int, default=16, help="sequences of the periodic evaluation")
     p.add_argument("--time-budget", type=positive_float, default=None, metavar="MINUTES",
                    help="stop (with a checkpoint) after this many minutes of training")
+    p.add_argument("--fit-forecast", action="store_true",
+                   help="then fit the ego's control forecast on the trained world model, as `pfp-rl fit-forecast` "
+                        "does with its defaults on --data (and --eval-data), into OUT/forecast/: the shipped model's "
+                        "last stage. With --time-budget, the training stops --forecast-reserve minutes earlier")
+    p.add_argument("--forecast-reserve", type=positive_float, default=5.0, metavar="MINUTES",
+                   help="minutes of --time-budget kept for --fit-forecast (default 5: the fit takes 3.5-4.2 min on "
+                        "one core)")
+    p.add_argument("--forecast-windows", type=positive_int, default=8192,
+                   help="--fit-forecast's windows (default 8192)")
+    p.add_argument("--forecast-steps", type=positive_int, default=3000,
+                   help="--fit-forecast's AdamW steps per member (default 3000)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/latest.pt")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:1 ... (default: cuda if available)")
     add_threads_argument(p, help="torch threads per process (default: torch's; 0 = torch's default); 1 is safest "
@@ -149,21 +161,52 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                         "shipped pfp_rl/assets/cpu.pt), its perception frozen, no pre-training")
 
 
+def _training_budget_s(args: argparse.Namespace) -> float | None:
+    """Seconds of the main training loop: --time-budget, less --forecast-reserve with --fit-forecast."""
+    if args.time_budget is None:
+        return None
+    if not args.fit_forecast:
+        return 60 * args.time_budget
+    if args.time_budget <= args.forecast_reserve:
+        raise ValueError(f"--time-budget {args.time_budget:g} leaves no training time after --forecast-reserve "
+                         f"{args.forecast_reserve:g} (minutes) for --fit-forecast; give a budget above the reserve.")
+    return 60 * (args.time_budget - args.forecast_reserve)
+
+
 def run(args: argparse.Namespace) -> int:
+    import time
+
     from pfp_rl.training.loop import train
 
+    started = time.monotonic()
     apply_threads(args.threads)
     config = build_config(args)
-    checked_device(args.device)
-    writable_folder(args.out, "--out")
+    device = checked_device(args.device)
+    out = writable_folder(args.out, "--out")
+    budget_s = _training_budget_s(args)
+    if args.fit_forecast:  # checked, and its code loaded, before the hour of training
+        from pfp_rl.training.distributed import default_device
+        from pfp_rl.training.forecast_fit import check_forecastable
+        from pfp_rl.training.forecast_run import ForecastFitSettings, describe_fit, fit_forecast_run
+
+        check_forecastable(config)
     result = train(config, data=args.data, eval_data=args.eval_data, out=args.out, device=args.device,
                    resume=args.resume, progress=not args.no_progress, eval_sequences=args.eval_sequences,
-                   time_budget_s=None if args.time_budget is None else 60 * args.time_budget, compile=args.compile,
-                   perception_from=args.perception_from, init_from=args.init_from)
+                   time_budget_s=budget_s, compile=args.compile, perception_from=args.perception_from,
+                   init_from=args.init_from)
     if result.rank_digests and len(result.rank_digests) > 1 and len(set(result.rank_digests)) > 1:
         print("pfp-rl train: warning: ranks ended with different weights", file=sys.stderr)
-    if os.environ.get("RANK", "0") == "0":
-        print(f"trained {result.step} steps in {result.seconds:.0f} s ({result.stopped}); checkpoint {result.checkpoint}")
+    if os.environ.get("RANK", "0") != "0":
+        return 0
+    print(f"trained {result.step} steps in {result.seconds:.0f} s ({result.stopped}); checkpoint {result.checkpoint}")
+    if args.fit_forecast:
+        settings = ForecastFitSettings(windows=args.forecast_windows, steps=args.forecast_steps)
+        summary = fit_forecast_run(result.checkpoint, args.data, out / "forecast", settings=settings,
+                                   eval_data=args.eval_data,
+                                   device=device or default_device(), progress=not args.no_progress)
+        print(describe_fit(summary))
+        print(f"the world model and its forecast in {time.monotonic() - started:.0f} s; the model to use: "
+              f"{summary['checkpoint']}")
     return 0
 
 

@@ -282,6 +282,12 @@ class DecoderConfig:
     is further from the truth than the last controls' (docs/LEARNING.md, "The ego's own future": at 0.25 the
     model of 2026-12-22 is above the shipped weights on the junction and both racetrack tuning sets). No
     weights."""
+    forecast_speed_gain: float = 1.0
+    """With ``odometry_controls="predicted"``: the share in [0, 1] of the speed forecast's residuals that the
+    odometry reads, on top of ``forecast_gain`` (the steering's stay at ``forecast_gain``). 0 moves the view at the
+    last speed along the forecast's steering: on held-out junction windows the speed forecast gains far less over
+    the last speed than the steering forecast over the last steering (docs/LEARNING.md, "The speed forecast"). No
+    weights."""
     forecast_members: int = 1
     """With ``odometry_controls="predicted"``: how many :class:`~pfp_rl.models.ego_motion.EgoControlPredictor` s the
     forecast averages (:class:`~pfp_rl.models.ego_motion.EgoControlEnsemble`; ``pfp-rl fit-forecast`` fits each on
@@ -344,6 +350,10 @@ class DecoderConfig:
                 and 0.0 <= self.forecast_gain <= 1.0,
                 f"decoder.forecast_gain is the share of the forecast's residuals kept, in [0, 1]; got "
                 f"{self.forecast_gain!r}.")
+        require(isinstance(self.forecast_speed_gain, (int, float)) and not isinstance(self.forecast_speed_gain, bool)
+                and 0.0 <= self.forecast_speed_gain <= 1.0,
+                f"decoder.forecast_speed_gain is the share of the speed forecast's residuals kept, in [0, 1]; got "
+                f"{self.forecast_speed_gain!r}.")
         require(isinstance(self.forecast_members, int) and not isinstance(self.forecast_members, bool)
                 and self.forecast_members >= 1,
                 f"decoder.forecast_members is how many forecasts are averaged, an int >= 1; got "

@@ -322,7 +322,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
     if "ego_controls" in parts:  # after the sampler: an imagined rollout's context (latent_encoder) needs no controls
         stages.append(TensorDictModule(EgoControlForecast(parts["ego_controls"], present_index=data.present_index,
                                                           top_speed=config.decoder.forecast_top_speed,
-                                                          gain=config.decoder.forecast_gain),
+                                                          gain=config.decoder.forecast_gain,
+                                                          speed_gain=config.decoder.forecast_speed_gain),
                                        in_keys=[keys.DYNAMICS, keys.COMMAND, keys.SPEED, keys.STEERING],
                                        out_keys=[keys.EGO_SPEED, keys.EGO_STEERING]))
     rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])

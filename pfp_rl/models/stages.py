@@ -87,7 +87,8 @@ class EgoControlForecast(nn.Module):
     z_t, without a gradient path back into the dynamics, the present frame's command and the controls applied
     over the last frame (a dataset's frame t-1). With ``top_speed`` (m/s, ``decoder.forecast_top_speed``) the
     forecast's residuals on the last controls fade out linearly from ``top_speed`` to ``1.5 * top_speed``, where
-    the forecast is the last controls; ``gain`` (``decoder.forecast_gain``, in [0, 1]) scales what is left of them.
+    the forecast is the last controls; ``gain`` (``decoder.forecast_gain``, in [0, 1]) scales what is left of them,
+    and ``speed_gain`` (``decoder.forecast_speed_gain``) the speed's once more.
 
     Shapes:
         dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], speed and steering
@@ -95,9 +96,10 @@ class EgoControlForecast(nn.Module):
     """
 
     def __init__(self, predictor: EgoControlEnsemble, *, present_index: int, top_speed: float | None = None,
-                 gain: float = 1.0) -> None:
+                 gain: float = 1.0, speed_gain: float = 1.0) -> None:
         super().__init__()
-        self.predictor, self.present_index, self.top_speed, self.gain = predictor, present_index, top_speed, gain
+        self.predictor, self.present_index, self.top_speed = predictor, present_index, top_speed
+        self.gain, self.speed_gain = gain, speed_gain
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,14 +107,19 @@ class EgoControlForecast(nn.Module):
         command = _present_command(command, len(lead), p)
         last_speed, last_steering = speed[..., p - 1, :], steering[..., p - 1, :]
         forecast = self.predictor(dynamics[..., p, :, :, :].detach(), command, last_speed, last_steering)
-        if self.top_speed is None and self.gain == 1.0:
+        if self.top_speed is None and self.gain == 1.0 and self.speed_gain == 1.0:
             return forecast
         weight = torch.full_like(last_speed, self.gain).unsqueeze(-2)
         if self.top_speed is not None:  # full residuals up to top_speed, none from 1.5 x: the last controls there
             fade = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0)
             weight = weight * fade.unsqueeze(-2)
-        return tuple(last.unsqueeze(-2) + weight * (value - last.unsqueeze(-2))
-                     for value, last in zip(forecast, (last_speed, last_steering)))
+        speed_out, steering_out = forecast
+        return (_shrunk(speed_out, last_speed, self.speed_gain * weight), _shrunk(steering_out, last_steering, weight))
+
+
+def _shrunk(forecast: torch.Tensor, last: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``last`` + ``weight`` x the forecast's residual on it; forecast [*, N_f, 1], last [*, 1], weight [*, 1, 1]."""
+    return last.unsqueeze(-2) + weight * (forecast - last.unsqueeze(-2))
 
 
 class OptionalStage(TensorDictModuleBase):

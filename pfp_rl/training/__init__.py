@@ -1,6 +1,7 @@
 """Training: the loop (:mod:`~pfp_rl.training.loop`, with resume, time budget and DDP), perception
 pre-training (:mod:`~pfp_rl.training.pretrain`), the ego's control forecast fitted on a trained world model
-(:mod:`~pfp_rl.training.forecast_fit`), torchrun helpers (:mod:`~pfp_rl.training.distributed`),
+(:mod:`~pfp_rl.training.forecast_fit`; one fit from checkpoint to checkpoint: :mod:`~pfp_rl.training.forecast_run`),
+torchrun helpers (:mod:`~pfp_rl.training.distributed`),
 checkpoints (:mod:`~pfp_rl.training.checkpoint`) and opt-in ``torch.compile``
 (:mod:`~pfp_rl.training.compile`).
 
@@ -22,6 +23,8 @@ _EXPORTS: dict[str, str] = {
     "with_forecast": "pfp_rl.training.forecast_fit",
     "encode_windows": "pfp_rl.training.forecast_fit",
     "fit_ego_forecast": "pfp_rl.training.forecast_fit",
+    "fit_forecast_run": "pfp_rl.training.forecast_run",
+    "ForecastFitSettings": "pfp_rl.training.forecast_run",
     "CheckpointError": "pfp_rl.training.checkpoint",
     "save_checkpoint": "pfp_rl.training.checkpoint",
     "load_checkpoint": "pfp_rl.training.checkpoint",

@@ -24,6 +24,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from pfp_rl import keys
+from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.sources import Paths, iter_fixed_batches
 from pfp_rl.models.pfp_model import PFPModel
 from pfp_rl.objectives.terms import ego_control_loss
@@ -45,9 +46,10 @@ class ForecastFitResult:
     gate: dict[str, float] = field(default_factory=dict)
 
 
-def check_forecastable(model: PFPModel) -> None:
-    """Raise a ValueError unless ``model``'s odometry reads the last applied controls or a forecast of them."""
-    decoder = model.config.decoder
+def check_forecastable(config: PFPConfig) -> None:
+    """Raise a ValueError unless the odometry of ``config``'s model reads the last applied controls or a forecast of
+    them (checked before training or encoding)."""
+    decoder = config.decoder
     if not decoder.odometry or decoder.odometry_controls == "next":
         raise ValueError(f"A forecast replaces the last applied controls the odometry reads; this model has "
                          f"decoder.odometry={decoder.odometry}, odometry_controls={decoder.odometry_controls!r}. Use a "
@@ -59,7 +61,7 @@ def with_forecast(model: PFPModel, *, members: int = 1, top_speed: float | None 
     (``decoder.odometry_controls="predicted"``, ``decoder.forecast_top_speed=top_speed``), every other part's weights
     (and freezing) as in ``model``. Unfitted, the forecast is the last applied controls: the copy predicts what
     ``model`` predicts when it reads those (``"last"``)."""
-    check_forecastable(model)
+    check_forecastable(model.config)
     config = model.config.replace(decoder={"odometry_controls": "predicted", "forecast_members": members,
                                            "forecast_top_speed": top_speed})
     return model.rebuilt(config, fresh=("ego_controls",))

@@ -26,6 +26,7 @@ def test_argument_types_by_hand():
     (["collect", "--scenario", "highway", "--episodes", "1", "--out", "x", "--duration", "0"], "--duration"),
     (["train", "--data", "d", "--out", "o", "--time-budget", "-1"], "--time-budget"),
     (["train", "--data", "d", "--out", "o", "--set", "x.y=1", "--steps", "0"], "--steps"),
+    (["train", "--data", "d", "--out", "o", "--forecast-reserve", "0"], "--forecast-reserve"),
     (["demo", "--train-minutes", "-5"], "--train-minutes"),
     (["drive", "--policy", "expert", "--max-steps", "0"], "--max-steps"),
     (["imitate", "--data", "d", "--out", "o", "--lr", "0"], "--lr"),

@@ -177,6 +177,25 @@ def test_the_forecast_gain_shrinks_the_residuals_toward_the_last_controls():
             config.replace(decoder={"forecast_gain": bad})
 
 
+def test_the_speed_gain_shrinks_the_speed_forecast_alone():
+    model, config = _model_forecasting_a_constant_step()
+    n_f, p = config.data.future_frames, config.data.present_index
+    batch = _batch(config)
+    last_speed = batch.get(keys.SPEED)[:, p - 1 : p, 0].expand(-1, n_f)
+    steer = batch.get(keys.STEERING)[:, p - 1 : p, 0].expand(-1, n_f)
+    for speed_gain, gain, speed_kept, steering_kept in ((0.0, 1.0, 0.0, 1.0), (0.5, 1.0, 0.5, 1.0),
+                                                         (0.5, 0.5, 0.25, 0.5), (1.0, 1.0, 1.0, 1.0)):
+        shrunk = type(model)(config.replace(decoder={"forecast_speed_gain": speed_gain, "forecast_gain": gain}),
+                             model.parts, "none")
+        with torch.no_grad():
+            out = shrunk(batch.clone())
+        assert torch.allclose(out.get(keys.EGO_SPEED)[..., 0], last_speed + speed_kept), (speed_gain, gain)
+        assert torch.allclose(out.get(keys.EGO_STEERING)[..., 0], steer + 0.1 * steering_kept), (speed_gain, gain)
+    for bad in (-0.1, 1.5, True, "half"):
+        with pytest.raises(ValueError, match=r"forecast_speed_gain is the share of .* kept, in \[0, 1\]"):
+            config.replace(decoder={"forecast_speed_gain": bad})
+
+
 def test_predicted_controls_need_the_odometry():
     with pytest.raises(ValueError, match="odometry_controls='predicted' forecasts the controls the odometry reads"):
         PFPConfig.preset("debug").replace(decoder={"odometry_controls": "predicted"})

@@ -1,6 +1,7 @@
 """The ego's forecast fitted after the world model (pfp_rl.training.forecast_fit, `pfp-rl fit-forecast`): the copy
 that reads it starts at the last controls' futures, the windows hold what the data say, fitting learns a forecast
-the last controls cannot make and changes nothing else, and the command writes a model that loads."""
+the last controls cannot make and changes nothing else, and `fit-forecast` (or `train --fit-forecast`, after
+the world model) writes a model that loads."""
 import json
 
 import pytest
@@ -120,4 +121,38 @@ def test_cli_fit_forecast_refuses_a_model_that_reads_the_next_controls(tiny_inte
                                  model=_world_model(CFG.replace(decoder={"odometry_controls": "next"})))
     proc = run_cli("fit-forecast", "--checkpoint", checkpoint, "--data", tiny_intersection, "--out", tmp_path / "run")
     assert proc.returncode == 2 and "odometry_controls='next'" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+WORLD_MODEL_OPTIONS = ("--set", "decoder.present_path=warp", "--set", "decoder.pinned_class=4", "--set",
+                       "decoder.odometry=true", "--set", "decoder.odometry_controls=last")
+
+
+def test_cli_train_fit_forecast_trains_the_world_model_then_fits_its_forecast(tiny_intersection, tmp_path, run_cli):
+    out = tmp_path / "run"
+    proc = run_cli("train", "--data", tiny_intersection, "--preset", "debug", *WORLD_MODEL_OPTIONS, "--steps", "4",
+                   "--batch-size", "2", "--pretrain-steps", "2", "--fit-forecast", "--forecast-windows", "32",
+                   "--forecast-steps", "5", "--time-budget", "30", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "forecast" / "summary.json").read_text())
+    assert summary["started_from"] == str(out / "checkpoints" / "latest.pt")
+    assert summary["settings"]["windows"] == summary["windows"] == 32 and summary["settings"]["steps"] == 5
+    assert len(summary["member_loss_end"]) == summary["settings"]["members"] == 5
+    model = load_model(summary["checkpoint"])
+    assert model.config.decoder.odometry_controls == "predicted" and model.parts["ego_controls"].familiarity.fitted
+    world = load_model(out / "checkpoints" / "latest.pt")
+    assert world.config.decoder.odometry_controls == "last"
+    trained, fitted = world.parts["dynamics"].state_dict(), model.parts["dynamics"].state_dict()
+    assert all(torch.equal(trained[name], fitted[name]) for name in trained)  # the fit trains the forecast alone
+    assert f"the model to use: {summary['checkpoint']}" in proc.stdout
+
+
+@pytest.mark.parametrize("options, message", [
+    ((), "decoder.odometry=False"),  # the debug preset's odometry cannot read a forecast
+    ((*WORLD_MODEL_OPTIONS, "--time-budget", "4"), "leaves no training time after --forecast-reserve 5"),
+])
+def test_cli_train_fit_forecast_refuses_before_training(tiny_intersection, tmp_path, run_cli, options, message):
+    proc = run_cli("train", "--data", tiny_intersection, "--preset", "debug", *options, "--steps", "4",
+                   "--fit-forecast", "--out", tmp_path / "run", "--no-progress")
+    assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "run" / "checkpoints").exists()
