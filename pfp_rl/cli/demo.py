@@ -1,8 +1,9 @@
-"""``pfp-rl demo``: collect expert data, train the cpu preset briefly, evaluate, draw sampled futures.
+"""``pfp-rl demo``: collect expert data, train the cpu preset briefly, fit its forecast of the ego's controls,
+evaluate, draw sampled futures.
 
-Takes about 7 minutes on 2 CPU cores (6.7 min measured) and ends by printing where the data, checkpoint,
-tables and pictures are. ``--quick`` is a smoke run of about 12 s on the debug preset (11-13 s measured with
-``--threads 1`` on one core, a training run on the other).
+Takes about 9 minutes on 2 CPU cores (9.3 min measured on one core beside a training run) and ends by printing
+where the data, checkpoint, tables and pictures are. ``--quick`` is a smoke run of about 15 s on the debug preset
+(15-18 s measured with ``--threads 1`` on one core, a training run on the other).
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def add_parser(subparsers) -> None:
     p = subparsers.add_parser("demo", help="end to end: collect, train, evaluate, visualize",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="pfp_demo", help="output folder (default ./pfp_demo); reused if it exists")
-    p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about 12 s)")
+    p.add_argument("--quick", action="store_true", help="tiny smoke run (debug preset, about 15 s)")
     p.add_argument("--train-minutes", type=positive_float, default=None,
                    help="cap on the training time: training stops at the demo's fixed steps or here "
                         "(default 8, quick 1)")

@@ -1,17 +1,19 @@
-"""The end-to-end demo: collect expert data, train, evaluate, draw sampled futures.
+"""The end-to-end demo: collect expert data, train, fit the forecast, evaluate, draw sampled futures.
 
 :func:`run_demo` is ``pfp-rl demo``. Under ``OUT`` it writes::
 
     OUT/data/<scenario>, OUT/data/test_<scenario>   training and held-out expert datasets
-    OUT/run/                                        the training run (checkpoints, logs)
+    OUT/run/                                        the world model's training run (checkpoints, logs)
+    OUT/forecast/                                   the same model with the ego's control forecast fitted on it
+                                                    (pfp-rl fit-forecast): the demo's model
     OUT/run/eval/eval.md, eval.json                 Tables 1, 2 and 4 with the Repeat-frame baseline
     OUT/shipped_eval/eval.md, eval.json             the same for the shipped model, on the same windows
     OUT/run/pictures/sequence_<i>.png, .gif         sampled futures (Figs. 4-5)
     OUT/demo_summary.json                           the stage times and where everything is
 
 Datasets and a finished run already in ``OUT`` are reused, so a second call only redoes what is
-missing. The default size takes about 7 minutes on 2 CPU cores; ``quick=True`` is a smoke run of about
-12 s on the debug preset (README, "The demo").
+missing. The default size takes about 9 minutes on 2 CPU cores; ``quick=True`` is a smoke run of about
+15 s on the debug preset (README, "The demo").
 """
 from __future__ import annotations
 
@@ -23,6 +25,7 @@ from pathlib import Path
 import torch
 
 from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.training.forecast_run import ForecastFitSettings
 
 __all__ = ["DemoSize", "DEMO_SIZES", "run_demo"]
 
@@ -46,21 +49,30 @@ class DemoSize:
     pictures: int
     duration: float | None = None
     """Episode time limit in seconds (None: the scenario's own)."""
+    decoder: dict | None = None
+    """Decoder options over the preset's (None: the preset's)."""
+    forecast: ForecastFitSettings | None = None
+    """The fit of the ego's control forecast after training (:mod:`pfp_rl.training.forecast_run`), or None."""
 
 
 DEMO_SIZES = {
     "full": DemoSize(preset="cpu", episodes={"intersection": 20, "roundabout": 20},
                      test_episodes={"intersection": 4, "roundabout": 4}, steps=400, batch_size=4,
-                     pretrain_steps=800, train_minutes=8.0, eval_sequences=32, pictures=3),
+                     pretrain_steps=800, train_minutes=8.0, eval_sequences=32, pictures=3,
+                     forecast=ForecastFitSettings(windows=2048, steps=1000)),
     "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
                       test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
-                      train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0),
+                      train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0,
+                      decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                               "odometry_controls": "last"},  # the cpu preset's odometry, which a forecast can read
+                      forecast=ForecastFitSettings(members=2, windows=32, steps=5)),
 }
 
 
 def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str | None = None, workers: int = 2,
              train_minutes: float | None = None, progress: bool = True, threads: int | None = 1) -> dict:
-    """Collect, train, evaluate and visualize; returns (and writes) the summary with the stage times.
+    """Collect, train, fit the forecast (if the size has one), evaluate and visualize; returns (and writes) the
+    summary with the stage times.
 
     Args:
         threads: torch threads of this process (None: torch's default). One is the default because
@@ -77,23 +89,30 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
     out = Path(out)
     config = _demo_config(size)
     times: dict[str, float] = {}
+    stages = 4 if size.forecast is None else 5
 
-    start = _stage(f"1/4 collect expert data ({sum(size.episodes.values())} + {sum(size.test_episodes.values())} "
-                   f"episodes, {workers} workers)")
+    episodes = f"{sum(size.episodes.values())} + {sum(size.test_episodes.values())} episodes"
+    start = _stage(f"1/{stages} collect expert data ({episodes}, {workers} workers)")
     train_paths, test_paths = _collect(out / "data", size, image_size=tuple(config.data.image_size), workers=workers,
                                        progress=progress)
     times["collect"] = time.monotonic() - start
 
     minutes = train_minutes if train_minutes is not None else size.train_minutes
-    start = _stage(f"2/4 train the {size.preset} preset (up to {size.steps} steps or {minutes:g} min)")
+    start = _stage(f"2/{stages} train the {size.preset} preset (up to {size.steps} steps or {minutes:g} min)")
     run_dir = out / "run"
     ckpt = run_dir / "checkpoints" / "latest.pt"
     result = train(config, data=train_paths, eval_data=test_paths, out=run_dir, device=device,
                    resume=ckpt.exists(), time_budget_s=60 * minutes, progress=progress,
                    eval_sequences=min(8, size.eval_sequences))
     times["train"] = time.monotonic() - start
+    world = ckpt
+    if size.forecast is not None:
+        start = _stage(f"3/{stages} fit the ego's control forecast ({size.forecast.members} x {size.forecast.steps} "
+                       f"steps on {size.forecast.windows} windows)")
+        ckpt = _fit_forecast(world, train_paths, out / "forecast", size.forecast, device=device, progress=progress)
+        times["fit_forecast"] = time.monotonic() - start
 
-    start = _stage(f"3/4 evaluate on {size.eval_sequences} held-out sequences")
+    start = _stage(f"{stages - 1}/{stages} evaluate on {size.eval_sequences} held-out sequences")
     report, md, js = _evaluate(ckpt, test_paths, run_dir / "eval", size, device=device)
     shipped = None
     if not quick:  # a few minutes of training are not the shipped hour: show both, on the same windows
@@ -102,7 +121,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
         shipped = _evaluate(default_checkpoint("model"), test_paths, out / "shipped_eval", size, device=device)[0]
     times["evaluate"] = time.monotonic() - start
 
-    start = _stage(f"4/4 draw {size.pictures} sequences with 3 sampled futures")
+    start = _stage(f"{stages}/{stages} draw {size.pictures} sequences with 3 sampled futures")
     from pfp_rl.data.sources import fixed_batches
     from pfp_rl.training.checkpoint import load_model
 
@@ -113,7 +132,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
 
     summary = {
         "data": [str(p) for p in train_paths], "test_data": [str(p) for p in test_paths],
-        "checkpoint": str(ckpt), "steps": result.step, "stopped": result.stopped,
+        "checkpoint": str(ckpt), "world_model": str(world), "steps": result.step, "stopped": result.stopped,
         "eval_markdown": str(md), "eval_json": str(js), "pictures": [str(p) for p in pictures],
         "shipped_eval_markdown": None if shipped is None else str(out / "shipped_eval" / "eval.md"),
         "seconds": {k: round(v, 1) for k, v in times.items()}, "total_seconds": round(sum(times.values()), 1),
@@ -131,10 +150,26 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
 
 def _demo_config(size: DemoSize) -> PFPConfig:
     """The size's preset with its training steps, batch and pre-training, evaluated 4 times along the way."""
-    return PFPConfig.preset(size.preset).replace(train={
+    return PFPConfig.preset(size.preset).replace(decoder=size.decoder or {}, train={
         "steps": size.steps, "batch_size": size.batch_size, "pretrain_steps": size.pretrain_steps,
         "eval_every": max(1, size.steps // 4), "checkpoint_every": max(1, size.steps // 8),
         "log_every": max(1, size.steps // 60)})
+
+
+def _fit_forecast(world: Path, train_paths: list[Path], out: Path, settings: ForecastFitSettings, *,
+                  device: str | None, progress: bool) -> Path:
+    """The forecast model's checkpoint: fitted on ``world`` from the training data, or the one already in
+    ``out`` when it is newer than ``world`` (a rerun of the demo)."""
+    from pfp_rl.training.distributed import default_device
+    from pfp_rl.training.forecast_run import describe_fit, fit_forecast_run
+
+    fitted = out / "checkpoints" / "latest.pt"
+    if fitted.exists() and fitted.stat().st_mtime >= world.stat().st_mtime:
+        return fitted
+    summary = fit_forecast_run(world, train_paths, out, settings=settings, device=device or default_device(),
+                               progress=progress)
+    print(describe_fit(summary))
+    return Path(summary["checkpoint"])
 
 
 def _stage(name: str) -> float:

@@ -12,6 +12,8 @@ import pytest
 from pfp_rl.cli import build_parser
 from pfp_rl.cli.train import parse_overrides
 from pfp_rl.config import PFPConfig
+from pfp_rl.study.demo import DEMO_SIZES
+from pfp_rl.training.checkpoint import load_model
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -79,8 +81,11 @@ def test_quick_demo_runs_end_to_end(quick_demo):
     out, proc = quick_demo
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     summary = json.loads((out / "demo_summary.json").read_text())
-    for key in ("checkpoint", "eval_markdown", "eval_json"):
+    for key in ("checkpoint", "world_model", "eval_markdown", "eval_json"):
         assert Path(summary[key]).exists(), key
+    assert Path(summary["checkpoint"]) == out / "forecast" / "checkpoints" / "latest.pt"  # the world model + its fit
+    assert load_model(summary["checkpoint"]).config.decoder.odometry_controls == "predicted"
+    assert "fit_forecast" in summary["seconds"] and "against the last controls'" in proc.stdout
     assert Path(summary["pictures"][0]).exists() and Path(summary["pictures"][0]).with_suffix(".gif").exists()
     assert "Repeat frame" in Path(summary["eval_markdown"]).read_text()
     assert "pictures:" in proc.stdout and "tables:" in proc.stdout and "checkpoint:" in proc.stdout
@@ -105,9 +110,10 @@ def test_eval_and_visualize_commands(quick_demo, tmp_path, run_cli):
 def test_train_command_resumes_the_demo_run(quick_demo, run_cli):
     out, proc = quick_demo
     assert proc.returncode == 0
-    tr = run_cli("train", "--data", str(out / "data" / "intersection"), "--preset", "debug", "--out", str(out / "run"),
-              "--steps", "6", "--batch-size", "2", "--pretrain-steps", "2", "--resume", "--no-progress",
-              "--device", "cpu")
+    decoder = [f"--set=decoder.{k}={v}" for k, v in DEMO_SIZES["quick"].decoder.items()]  # the demo's model
+    tr = run_cli("train", "--data", str(out / "data" / "intersection"), "--preset", "debug", *decoder,
+              "--out", str(out / "run"), "--steps", "6", "--batch-size", "2", "--pretrain-steps", "2", "--resume",
+              "--no-progress", "--device", "cpu")
     assert tr.returncode == 0, tr.stderr[-3000:]
     assert "trained 6 steps" in tr.stdout
 
