@@ -202,8 +202,8 @@ def run(args: argparse.Namespace) -> int:
     if args.fit_forecast:
         settings = ForecastFitSettings(windows=args.forecast_windows, steps=args.forecast_steps)
         summary = fit_forecast_run(result.checkpoint, args.data, out / "forecast", settings=settings,
-                                   eval_data=args.eval_data,
-                                   device=device or default_device(), progress=not args.no_progress)
+                                   eval_data=args.eval_data, device=device or default_device(),
+                                   progress=not args.no_progress)
         print(describe_fit(summary))
         print(f"the world model and its forecast in {time.monotonic() - started:.0f} s; the model to use: "
               f"{summary['checkpoint']}")
