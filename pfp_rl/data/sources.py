@@ -21,8 +21,8 @@ from tensordict import TensorDictBase
 from pfp_rl.config.pfp_config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 
-__all__ = ["Dataset", "open_datasets", "check_dataset", "fixed_batches", "iter_fixed_batches", "camera_scale",
-           "with_camera_scale"]
+__all__ = ["Dataset", "open_datasets", "check_dataset", "dataset_paths", "fixed_batches", "iter_fixed_batches",
+           "camera_scale", "with_camera_scale"]
 
 Paths = str | os.PathLike | Sequence[str | os.PathLike]
 
@@ -92,7 +92,8 @@ def _same_scale(a: float | None, b: float) -> bool:
     return a is not None and abs(a - b) <= 1e-6 * b
 
 
-def _as_list(paths: Paths) -> list[Path]:
+def dataset_paths(paths: Paths) -> list[Path]:
+    """One folder or several as a list of paths; a ValueError for none."""
     paths = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
     if not paths:
         raise ValueError("No dataset given; pass at least one folder written by `pfp-rl collect`.")
@@ -103,7 +104,7 @@ def _scales(paths: Paths) -> dict[str, float | None]:
     """Each dataset's metres per pixel, from its manifest."""
     from pfp_rl.data.dataset import read_manifest
 
-    return {str(path): read_manifest(path).get("metres_per_pixel") for path in _as_list(paths)}
+    return {str(path): read_manifest(path).get("metres_per_pixel") for path in dataset_paths(paths)}
 
 
 def _shared(scales: dict[str, float | None]) -> float | None:
@@ -149,7 +150,7 @@ def open_datasets(paths: Paths, config: PFPConfig, *, sequence_length: int | Non
     from pfp_rl.data.dataset import load_expert_data
 
     datasets = []
-    for path in _as_list(paths):
+    for path in dataset_paths(paths):
         buffer, manifest = load_expert_data(path)
         check_dataset(manifest, config, path=str(path), sequence_length=sequence_length, check_scale=check_scale)
         datasets.append(Dataset(path, manifest, buffer.storage))

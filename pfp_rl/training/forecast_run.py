@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from pfp_rl.data.sources import Paths
+from pfp_rl.data.sources import Paths, dataset_paths
 from pfp_rl.training.checkpoint import load_model, save_checkpoint
 from pfp_rl.training.forecast_fit import (check_forecastable, encode_windows, fit_ego_forecast, forecast_loss,
                                           with_forecast)
@@ -52,7 +52,7 @@ def fit_forecast_run(checkpoint: str | Path, data: Paths, out: str | Path, *,
     result = fit_ego_forecast(model, windows, steps=settings.steps, batch_size=settings.batch_size, lr=settings.lr,
                               weight_decay=settings.weight_decay, feature_noise=settings.feature_noise,
                               seed=settings.seed, progress=progress)
-    summary = {"started_from": str(checkpoint), "data": [str(p) for p in _as_list(data)], "top_speed": top_speed,
+    summary = {"started_from": str(checkpoint), "data": [str(p) for p in dataset_paths(data)], "top_speed": top_speed,
                "settings": asdict(settings),
                **{k: getattr(result, k) for k in ("steps", "windows", "last_controls_loss", "member_loss_start",
                                                   "member_loss_end", "gate")}}
@@ -68,10 +68,6 @@ def fit_forecast_run(checkpoint: str | Path, data: Paths, out: str | Path, *,
     summary["checkpoint"] = str(path)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
-
-
-def _as_list(data: Paths) -> list:
-    return list(data) if isinstance(data, (list, tuple)) else [data]
 
 
 def describe_fit(summary: dict) -> str:
