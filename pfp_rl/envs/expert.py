@@ -23,6 +23,7 @@ Examples:
 from __future__ import annotations
 
 import numpy as np
+from highway_env import utils
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
@@ -102,8 +103,40 @@ class ExpertVehicle(_FrameStats, IDMVehicle):
         self.refused = False
 
     def act(self, action=None) -> None:
-        """Ignores the env's action: the expert drives itself."""
+        """Ignores the env's action: the expert drives itself. Its steering and routes are highway-env's; its IDM
+        acceleration measures each lane's gap along that lane (:meth:`_idm_acceleration`)."""
         super().act()
+        if not self.crashed:
+            self.action["acceleration"] = self._idm_acceleration()
+
+    def _idm_acceleration(self) -> float:
+        """IDM on the ego's lane and, while its target lane differs, the lower of that and IDM on the target lane.
+
+        highway-env's ``IDMVehicle.act`` measures the target lane's gap along the ego's own lane. Where the target is
+        a lane that starts elsewhere (a roundabout's exit road, while the ego is still on the ring) that puts a car
+        far down the exit road beside the ego: it braked at -6 m/s^2 with no car near (seed 118 of the roundabout).
+        """
+        acceleration = self._lane_acceleration(self.lane_index)
+        if self.lane_index != self.target_lane_index:
+            acceleration = min(acceleration, self._lane_acceleration(self.target_lane_index))
+        return float(np.clip(acceleration, -self.ACC_MAX, self.ACC_MAX))
+
+    def _lane_acceleration(self, lane_index) -> float:
+        """IDM's acceleration behind the car ahead on ``lane_index``, its gap measured along that lane."""
+        front, _ = self.road.neighbour_vehicles(self, lane_index)
+        acceleration = self.acceleration(self)  # IDM's free-road term: toward the target speed
+        if front is not None:
+            gap = self.lane_distance_to(front, self.road.network.get_lane(lane_index))
+            acceleration -= self.COMFORT_ACC_MAX * (self.desired_gap(self, front) / utils.not_zero(gap)) ** 2
+        return acceleration
+
+    def step(self, dt: float) -> None:
+        """One simulation tick that never drives backwards: braking stops at 0 m/s. IDM has no floor and
+        highway-env's kinematics go down to -40 m/s, so a hard brake near standstill reversed the ego (to -22 m/s
+        over 5 s at a roundabout's exit, seed 118)."""
+        if self.action and not self.crashed:
+            self.action["acceleration"] = max(self.action["acceleration"], -max(float(self.speed), 0.0) / dt)
+        super().step(dt)
 
     def issue(self, command: int | str) -> bool:
         """Issue a command; returns False (and records a refusal) where it is impossible."""

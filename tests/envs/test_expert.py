@@ -108,3 +108,21 @@ def test_normalised_action_matches_continuous_action_ranges():
 def test_a_session_reads_its_action_ranges_from_the_env():
     session = DrivingSession("highway", BEVSpec((16, 16), 1.0))
     assert session.action_ranges == {"acceleration_range": (-5.0, 5.0), "steering_range": (-np.pi / 4, np.pi / 4)}
+
+
+def test_the_expert_leaves_the_ring_by_its_exit_instead_of_braking_and_reversing():
+    # seed 118: the ego reaches its exit on the ring's inner lane. highway-env's IDM measured the exit road's car
+    # (60 m ahead) along the ring, braked at -6 m/s^2 and drove backwards to -22 m/s before the episode ended.
+    session, records, pasts = _run("roundabout", None, 54, seed=118)
+    speeds = np.array([p["speed"] for p in pasts])
+    assert speeds.min() >= 0.0
+    assert session.ego.lane_index[:2] == ("exs", "exr") and speeds[-5:].min() > 6.0
+
+
+def test_the_expert_brakes_to_a_standstill_and_not_beyond():
+    session, _, _ = _run("intersection", "straight", 1)
+    ego, dt = session.ego, 1 / session.env.unwrapped.config["simulation_frequency"]
+    ego.speed = 0.2
+    ego.action = {"acceleration": -6.0, "steering": 0.0}
+    ego.step(dt)  # -6 m/s^2 over one tick would reach -0.2 m/s
+    assert ego.speed == pytest.approx(0.0, abs=1e-9) and ego.action["acceleration"] == pytest.approx(-0.2 / dt)
