@@ -1,7 +1,7 @@
 """``pfp-rl demo``: collect expert data, train the cpu preset briefly, fit its forecast of the ego's controls,
 evaluate, draw sampled futures.
 
-Takes about 9 minutes on 2 CPU cores (9.3 min measured on one core beside a training run) and ends by printing
+Takes about 9 minutes on 2 CPU cores (9.3 and 10.0 min measured on one core beside a training run) and ends by printing
 where the data, checkpoint, tables and pictures are. ``--quick`` is a smoke run of about 15 s on the debug preset
 (15-18 s measured with ``--threads 1`` on one core, a training run on the other).
 """
