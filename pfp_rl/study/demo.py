@@ -25,6 +25,7 @@ from pathlib import Path
 import torch
 
 from pfp_rl.config.pfp_config import PFPConfig
+from pfp_rl.config.presets import EGO_CLASS
 from pfp_rl.training.forecast_run import ForecastFitSettings
 
 __all__ = ["DemoSize", "DEMO_SIZES", "run_demo"]
@@ -63,7 +64,7 @@ DEMO_SIZES = {
     "quick": DemoSize(preset="debug", episodes={"intersection": 1, "roundabout": 1},
                       test_episodes={"intersection": 1}, steps=4, batch_size=2, pretrain_steps=2,
                       train_minutes=1.0, eval_sequences=4, pictures=1, duration=4.0,
-                      decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                      decoder={"present_path": "warp", "pinned_class": EGO_CLASS, "odometry": True,
                                "odometry_controls": "last"},  # the cpu preset's odometry, which a forecast can read
                       forecast=ForecastFitSettings(members=2, windows=32, steps=5)),
 }
