@@ -21,6 +21,7 @@ _EXPORTS: dict[str, str] = {
     **{name: "pfp_rl.config.parts" for name in _PARTS},
     "PRESET_PARTS": "pfp_rl.config.presets",
     "EGO_CLASS": "pfp_rl.config.presets",
+    "SHIPPED_DECODER_SWITCHES": "pfp_rl.config.presets",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -288,6 +288,12 @@ class DecoderConfig:
     last speed along the forecast's steering: on held-out junction windows the speed forecast gains far less over
     the last speed than the steering forecast over the last steering (docs/LEARNING.md, "The speed forecast"). No
     weights."""
+    forecast_stopped_speed: float | None = None
+    """With ``odometry_controls="predicted"``: the last speed (m/s) at and below which the speed forecast's residuals
+    do not apply, so that a stopped ego is forecast to stay as slow as it is; they fade in linearly to full at twice
+    it. The training windows hold almost no waits, and on held-out junction windows that start stopped the speed
+    forecast's error is above the last speed's (docs/LEARNING.md, "A stopped ego stays stopped"). None: no floor.
+    No weights."""
     forecast_members: int = 1
     """With ``odometry_controls="predicted"``: how many :class:`~pfp_rl.models.ego_motion.EgoControlPredictor` s the
     forecast averages (:class:`~pfp_rl.models.ego_motion.EgoControlEnsemble`; ``pfp-rl fit-forecast`` fits each on
@@ -325,6 +331,18 @@ class DecoderConfig:
     the observed flow (``odometry``, ``present_flow``); False keeps the observed flow alone, the weights unused:
     on scenes unlike the training data the learned flow was measured to hurt (docs/LEARNING.md)."""
 
+    vehicle_motion: bool = False
+    """With ``present_path="warp"`` and ``odometry``: move each other car of the present frame at the velocity it was
+    seen moving from frame t-1 to t (``pfp_rl.models.vehicle_motion``: connected components of the present's vehicle
+    pixels, matched by overlap to frame t-1 moved along the odometry), instead of with the static scene, which is
+    all a backward warp can do. No weights."""
+    vehicle_top_speed: float = 30.0
+    """With ``vehicle_motion``: the fastest (m/s) a tracked car may move against the static scene, which sets how far
+    the tracker searches, ``ceil(vehicle_top_speed / data.frame_rate / data.metres_per_pixel)`` pixels per frame
+    (30 m/s: 8 px at 5 Hz and 0.75 m/px). A faster car is not matched and moves with the scene. 30 against 15 m/s:
+    +1.5 and +0.6 points on the highway's and merge's tuning windows, within 0.07 at the junctions (docs/LEARNING.md,
+    "Other cars at their own velocity"). No weights."""
+
     def __post_init__(self) -> None:
         _positive_ints("decoder.channels", tuple(self.channels))
         require(len(self.channels) == 3, f"decoder.channels must have 3 entries, got {self.channels!r}.")
@@ -338,6 +356,13 @@ class DecoderConfig:
         require(not self.pin_footprint or self.pinned_class >= 0,
                "decoder.pin_footprint=True keeps the pinned class's pixels in place: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
+        require(not self.vehicle_motion or (self.present_path == "warp" and self.odometry),
+                "decoder.vehicle_motion=True tracks the cars against the ego's odometry and moves them with the present "
+                f"path's warp: set decoder.present_path='warp' and decoder.odometry=True too (got present_path="
+                f"{self.present_path!r}, odometry={self.odometry}).")
+        require(isinstance(self.vehicle_top_speed, (int, float)) and not isinstance(self.vehicle_top_speed, bool)
+                and self.vehicle_top_speed > 0,
+                f"decoder.vehicle_top_speed is a speed in m/s > 0; got {self.vehicle_top_speed!r}.")
         require(not self.pin_argmax or self.pinned_class >= 0,
                "decoder.pin_argmax=True gives the pinned class its present pixels: set decoder.pinned_class too "
                f"(the ego is class 4), got {self.pinned_class}.")
@@ -346,6 +371,11 @@ class DecoderConfig:
                                                      and self.forecast_top_speed > 0),
                 f"decoder.forecast_top_speed is a speed in m/s > 0, or none for no limit; got "
                 f"{self.forecast_top_speed!r}.")
+        require(self.forecast_stopped_speed is None or (isinstance(self.forecast_stopped_speed, (int, float))
+                                                         and not isinstance(self.forecast_stopped_speed, bool)
+                                                         and self.forecast_stopped_speed > 0),
+                f"decoder.forecast_stopped_speed is a speed in m/s > 0, or none for no floor; got "
+                f"{self.forecast_stopped_speed!r}.")
         require(isinstance(self.forecast_gain, (int, float)) and not isinstance(self.forecast_gain, bool)
                 and 0.0 <= self.forecast_gain <= 1.0,
                 f"decoder.forecast_gain is the share of the forecast's residuals kept, in [0, 1]; got "

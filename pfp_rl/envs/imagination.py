@@ -18,10 +18,15 @@ class AnchoredImaginationStep(nn.Module):
     """One imagined step of a model with a present path: the future feature, then the present frame's
     prediction moved by the composed displacement and corrected (:meth:`PresentAnchoredDecoders.step`).
 
+    Called with keywords (the env maps its keys to them). ``step`` counts the imagined steps so far, so this one
+    decodes frame t + step + 1; ``vehicles`` and ``vehicle_velocity`` are the present path's tracked cars
+    (``decoder.vehicle_motion``), moved by that horizon.
+
     Shapes:
         hidden [*, D, C_d, h, w], latent [*, L], the anchor entries ([*, K + 1 | 1 | 2, H, W]),
-        displacement [*, 2, H, W], action [*, A] (ignored unless action-conditioned) -> hidden, the
-        displacement and the decoded ``outputs``, each [*, C, H, W]
+        displacement [*, 2, H, W], step [*, 1] (int), action [*, A] (ignored unless action-conditioned),
+        vehicles [*, N, H, W], vehicle_velocity [*, N, 2] -> hidden, the displacement, the next step and the
+        decoded ``outputs``, each [*, C, H, W]
     """
 
     def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, *,
@@ -30,12 +35,16 @@ class AnchoredImaginationStep(nn.Module):
         self.predictor, self.decoders = predictor, decoders
         self.outputs = tuple(outputs)
 
-    def forward(self, hidden, latent, present, keep, observed_flow, displacement, action=None):
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, step, action=None, vehicles=None,
+                vehicle_velocity=None):
         g, hidden = self.predictor.step(latent, hidden, action if self.predictor.action_dim else None)
         anchor = {"present": present, "keep": keep, "observed_flow": observed_flow}
-        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement, depth="depth" in self.outputs)
+        if vehicles is not None:
+            anchor.update(vehicles=vehicles, vehicle_velocity=vehicle_velocity)
+        segmentation, depth, flow, displacement = self.decoders.step(g, anchor, displacement, depth="depth" in self.outputs,
+                                                                     horizon=step + 1)
         decoded = {"segmentation": segmentation, "depth": depth, "flow": flow}
-        return (hidden, displacement, *(decoded[o] for o in self.outputs))
+        return (hidden, displacement, step + 1, *(decoded[o] for o in self.outputs))
 
 
 class ForecastEgoImaginationStep(nn.Module):
@@ -45,8 +54,7 @@ class ForecastEgoImaginationStep(nn.Module):
 
     Shapes:
         as :class:`AnchoredImaginationStep`, plus ego_flows [*, N_f, 2, H, W] (the odometry's flow of each forecast
-        frame, computed once at reset) and step [*, 1] (int, the imagined steps so far) -> hidden, the displacement,
-        the next step and the decoded ``outputs``
+        frame, computed once at reset) -> hidden, the displacement, the next step and the decoded ``outputs``
     """
 
     def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, *,
@@ -54,14 +62,14 @@ class ForecastEgoImaginationStep(nn.Module):
         super().__init__()
         self.anchored = AnchoredImaginationStep(predictor, decoders, outputs=outputs)
 
-    def forward(self, hidden, latent, present, keep, observed_flow, displacement, ego_flows, step, action=None):
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, step, ego_flows, action=None,
+                vehicles=None, vehicle_velocity=None):
         last = ego_flows.shape[-4] - 1
         index = step.long().clamp(max=last).reshape(*step.shape[:-1], 1, 1, 1, 1).expand(*ego_flows.shape[:-4], 1,
                                                                                            *ego_flows.shape[-3:])
         ego = ego_flows.gather(-4, index).squeeze(-4)
-        hidden, displacement, *decoded = self.anchored(hidden, latent, present, keep, observed_flow + ego, displacement,
-                                                       action)
-        return (hidden, displacement, step + 1, *decoded)
+        return self.anchored(hidden, latent, present, keep, observed_flow + ego, displacement, step, action, vehicles,
+                             vehicle_velocity)
 
 
 class ActionOdometryImaginationStep(nn.Module):
@@ -75,9 +83,9 @@ class ActionOdometryImaginationStep(nn.Module):
     reads the action too where it is action-conditioned.
 
     Shapes:
-        hidden [*, D, C_d, h, w], latent [*, L], the anchor entries ([*, K + 1 | 1 | 2, H, W], ``observed_flow``
-        without the odometry's), displacement [*, 2, H, W], speed [*, 1] m/s, action [*, 2] -> hidden, the
-        displacement, the next frame's speed and the decoded ``outputs``, each [*, C, H, W]
+        as :class:`AnchoredImaginationStep` (``observed_flow`` without the odometry's), plus speed [*, 1] m/s and
+        action [*, 2] -> hidden, the displacement, the next step, the next frame's speed and the decoded
+        ``outputs``, each [*, C, H, W]
     """
 
     def __init__(self, predictor: nn.Module, decoders: PresentAnchoredDecoders, kinematics: EgoKinematics, *,
@@ -89,13 +97,14 @@ class ActionOdometryImaginationStep(nn.Module):
         self.anchored = AnchoredImaginationStep(predictor, decoders, outputs=outputs)
         self.kinematics = kinematics
 
-    def forward(self, hidden, latent, present, keep, observed_flow, displacement, speed, action):
+    def forward(self, hidden, latent, present, keep, observed_flow, displacement, step, speed, action, vehicles=None,
+                vehicle_velocity=None):
         frame_speed, steering, next_speed = self.kinematics(action, speed)
         odometry = self.anchored.decoders.odometry
         ego_motion = odometry(frame_speed.to(observed_flow.dtype), steering.to(observed_flow.dtype))
-        hidden, displacement, *decoded = self.anchored(hidden, latent, present, keep, observed_flow + ego_motion,
-                                                       displacement, action)
-        return (hidden, displacement, next_speed, *decoded)
+        hidden, displacement, step, *decoded = self.anchored(hidden, latent, present, keep, observed_flow + ego_motion,
+                                                             displacement, step, action, vehicles, vehicle_velocity)
+        return (hidden, displacement, step, next_speed, *decoded)
 
 
 class ImaginationStep(nn.Module):

@@ -103,6 +103,9 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             step's action (see the module docstring), e.g. ``EgoKinematics.from_env(real_env)``; None: the
             odometry reads the context's controls, as in training.
         residual_actions, residual_cost: see the module docstring.
+        vehicle_motion: where the model's present path tracks the other cars (``decoder.vehicle_motion``), move
+            them at their velocities in the imagined frames, as the model does; False moves them with the scene,
+            which is cheaper (:class:`~pfp_rl.policies.PlanningPolicy` plans so, docs/DRIVING.md).
         device: defaults to the model's.
     """
 
@@ -110,7 +113,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                  reward: SceneReward | None = None, outputs: Sequence[str] = PREDICTIONS,
                  observe_predictions: bool = True, kinematics: EgoKinematics | None = None,
                  residual_actions: bool = False, residual_cost: float | Sequence[float] = 1.0,
-                 device: torch.device | str | None = None) -> None:
+                 vehicle_motion: bool = True, device: torch.device | str | None = None) -> None:
         if not isinstance(model, PFPModel):
             raise TypeError(f"PFPWorldModelEnv needs a PFPModel from pfp_rl.models.build_model, got {type(model).__name__}.")
         cost = torch.as_tensor(residual_cost, dtype=torch.float32).flatten()
@@ -130,27 +133,31 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
         pred_keys = [(keys.PREDICTION, o) for o in outputs]
         action_in = [keys.ACTION] if io.action_conditioned else []
         present_path = model.present_path
-        if kinematics is not None:
-            if present_path is None or present_path.odometry is None:
-                raise ValueError("kinematics= drives the odometry of the model's present path with the action, but "
-                                 "this model has none (decoder.present_path and decoder.odometry must be True).")
-            step = TensorDictModule(
-                ActionOdometryImaginationStep(model.future_predictor, present_path, kinematics, outputs=outputs),
-                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, keys.ANCHOR_SPEED, keys.ACTION],
-                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_SPEED, *pred_keys])
-        elif io.ego_forecast:
-            step = TensorDictModule(
-                ForecastEgoImaginationStep(model.future_predictor, present_path, outputs=outputs),
-                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, keys.ANCHOR_EGO_FLOWS, keys.ANCHOR_STEP, *action_in],
-                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_STEP, *pred_keys])
-        elif present_path is None:
+        tracks_vehicles = present_path is not None and present_path.vehicle_motion is not None and vehicle_motion
+        if kinematics is not None and (present_path is None or present_path.odometry is None):
+            raise ValueError("kinematics= drives the odometry of the model's present path with the action, but "
+                             "this model has none (decoder.present_path and decoder.odometry must be True).")
+        if present_path is None:
             step = TensorDictModule(ImaginationStep(model.future_predictor, model.decoders, outputs=outputs),
                                     in_keys=[keys.HIDDEN, keys.LATENT, *action_in], out_keys=[keys.HIDDEN, *pred_keys])
         else:  # the anchor rides along in the observation, the displacement grows step by step
-            step = TensorDictModule(
-                AnchoredImaginationStep(model.future_predictor, present_path, outputs=outputs),
-                in_keys=[keys.HIDDEN, keys.LATENT, *ANCHOR_KEYS, *action_in],
-                out_keys=[keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, *pred_keys])
+            anchored_in = {"hidden": keys.HIDDEN, "latent": keys.LATENT, "step": keys.ANCHOR_STEP,
+                           **{key[1]: key for key in ANCHOR_KEYS}}
+            if tracks_vehicles:
+                anchored_in.update(vehicles=keys.ANCHOR_VEHICLES, vehicle_velocity=keys.ANCHOR_VEHICLE_VELOCITY)
+            out_keys = [keys.HIDDEN, keys.ANCHOR_DISPLACEMENT, keys.ANCHOR_STEP]
+            if kinematics is not None:
+                module = ActionOdometryImaginationStep(model.future_predictor, present_path, kinematics, outputs=outputs)
+                anchored_in.update(speed=keys.ANCHOR_SPEED, action=keys.ACTION)
+                out_keys.append(keys.ANCHOR_SPEED)
+            elif io.ego_forecast:
+                module = ForecastEgoImaginationStep(model.future_predictor, present_path, outputs=outputs)
+                anchored_in.update(ego_flows=keys.ANCHOR_EGO_FLOWS)
+            else:
+                module = AnchoredImaginationStep(model.future_predictor, present_path, outputs=outputs)
+            if action_in and kinematics is None:
+                anchored_in.update(action=keys.ACTION)
+            step = TensorDictModule(module, in_keys=anchored_in, out_keys=[*out_keys, *pred_keys])
         world_model = TensorDictSequential(
             step,
             TensorDictModule(reward, in_keys=[keys.PRED_SEGMENTATION] + ([keys.PRED_FLOW] if "flow" in outputs else []),
@@ -158,6 +165,7 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             _DoneFromTerminated(),
         )
         super().__init__(world_model, device=device, batch_size=torch.Size([]))
+        self.tracks_vehicles = tracks_vehicles
         self.io, self.outputs, self.observe_predictions = io, outputs, bool(observe_predictions)
         self.kinematics = kinematics
         self.residual_actions = bool(residual_actions)
@@ -185,12 +193,16 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
             keys.IMAGINED: Composite({k[1]: Unbounded((1,)) for k in (keys.COLLISION_RISK, keys.OFF_ROAD_MASS, keys.PROGRESS)}),
         }
         if self._anchoring[0] is not None:
+            tracked = self._anchoring[0].vehicle_motion if self.tracks_vehicles else None
             observation[keys.ANCHOR] = Composite({
                 "present": Unbounded((k + 1, h, w)), "keep": Unbounded((1, h, w)),
                 "observed_flow": Unbounded((2, h, w)), "displacement": Unbounded((2, h, w)),
+                "step": Unbounded((1,), dtype=torch.int64),
                 **({"speed": Unbounded((1,))} if self.kinematics is not None else {}),
-                **({"ego_flows": Unbounded((io.data.future_frames, 2, h, w)),
-                    "step": Unbounded((1,), dtype=torch.int64)} if self._ego_forecast[0] is not None else {})})
+                **({"ego_flows": Unbounded((io.data.future_frames, 2, h, w))} if self._ego_forecast[0] is not None
+                   else {}),
+                **({"vehicles": Unbounded((tracked.max_components, h, w)),
+                    "vehicle_velocity": Unbounded((tracked.max_components, 2))} if tracked is not None else {})})
         if self.residual_actions:
             observation[keys.PRIOR_ACTION] = Bounded(-1.0, 1.0, (io.action_dim,))
         if self.observe_predictions:  # torchrl's step keeps the observation spec's keys only
@@ -281,10 +293,11 @@ class PFPWorldModelEnv(ModelBasedEnvBase):
                         if self.io.odometry else [])
             forecast = self._ego_forecast[0] is not None
             anchor = self._anchoring[0].anchor(td.get(keys.PIXELS), *odometry,
-                                               with_odometry=self.kinematics is None and not forecast)
+                                               with_odometry=self.kinematics is None and not forecast,
+                                               with_vehicles=self.tracks_vehicles)
+            anchor.update(step=torch.zeros(*lead, 1, dtype=torch.int64, device=self.device))
             if forecast:
-                anchor.update(ego_flows=self._ego_flows(td, context, odometry),
-                              step=torch.zeros(*lead, 1, dtype=torch.int64, device=self.device))
+                anchor.update(ego_flows=self._ego_flows(td, context, odometry))
             for name, value in anchor.items():
                 out.set((keys.ANCHOR, name), value)
             if self.kinematics is not None:

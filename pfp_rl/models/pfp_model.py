@@ -27,7 +27,7 @@ from torch import nn
 from pfp_rl import keys
 from pfp_rl.config.parts import TEMPORAL_BLOCK_ABLATIONS, DataConfig
 from pfp_rl.config.pfp_config import PFPConfig
-from pfp_rl.envs.labels import BLOCKING_CLASSES
+from pfp_rl.envs.labels import BLOCKING_CLASSES, VEHICLE
 from pfp_rl.models.control import ControlHead
 from pfp_rl.models.decoders import FutureDecoders
 from pfp_rl.models.distributions import FutureDistribution, PresentDistribution
@@ -41,6 +41,7 @@ from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.present_path import PresentAnchoredDecoders
 from pfp_rl.models.ray_depth import RayCastDepth
 from pfp_rl.models.rigid_flow import RigidFlowHead
+from pfp_rl.models.vehicle_motion import VehicleMotion
 from pfp_rl.models.stages import (
     LATENT_SOURCES,
     EgoControlForecast,
@@ -323,7 +324,8 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
         stages.append(TensorDictModule(EgoControlForecast(parts["ego_controls"], present_index=data.present_index,
                                                           top_speed=config.decoder.forecast_top_speed,
                                                           gain=config.decoder.forecast_gain,
-                                                          speed_gain=config.decoder.forecast_speed_gain),
+                                                          speed_gain=config.decoder.forecast_speed_gain,
+                                                          stopped_speed=config.decoder.forecast_stopped_speed),
                                        in_keys=[keys.DYNAMICS, keys.COMMAND, keys.SPEED, keys.STEERING],
                                        out_keys=[keys.EGO_SPEED, keys.EGO_STEERING]))
     rollout_keys = [keys.DYNAMICS, keys.LATENT] + ([keys.ACTION] if config.future.action_conditioning else [])
@@ -343,7 +345,10 @@ def _stages(config: PFPConfig, parts: dict[str, nn.Module], source: LatentSource
             pin_segmentation=dec.pin_segmentation, pin_footprint=dec.pin_footprint, pin_argmax=dec.pin_argmax,
             warp_depth=dec.warp_depth, ray_depth=rays if dec.present_depth == "rays" else None,
             depth_cast=rays if dec.depth_cast_weight > 0 else None, depth_cast_weight=dec.depth_cast_weight,
-            learned_flow=dec.learned_flow)
+            learned_flow=dec.learned_flow,
+            vehicle_motion=VehicleMotion.for_view(VEHICLE, top_speed=dec.vehicle_top_speed, frame_rate=data.frame_rate,
+                                                  metres_per_pixel=data.metres_per_pixel or 1.0)
+            if dec.vehicle_motion else None)
         decoder_keys = [keys.FUTURE_FEATURES, keys.PIXELS] + ([keys.SPEED, keys.STEERING] if dec.odometry else []) \
             + ([keys.EGO_SPEED, keys.EGO_STEERING] if "ego_controls" in parts else [])
     stages += [

@@ -45,7 +45,6 @@ true flows on 64 held-out windows: mIoU at +2 s 0.420 stepwise, 0.452 composed).
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from pfp_rl.models.decoders import FutureDecoders
@@ -54,43 +53,10 @@ from pfp_rl.models.odometry_flow import OdometryFlow
 from pfp_rl.models.perception import PerceptionEncoder, SingleFrameHeads
 from pfp_rl.models.ray_depth import RayCastDepth
 from pfp_rl.models.rigid_flow import RigidFlowHead
+from pfp_rl.models.vehicle_motion import VehicleMotion
+from pfp_rl.models.warp import backward_warp
 
-__all__ = ["PresentAnchoredDecoders", "backward_warp"]
-
-
-def backward_warp(image: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
-    """``out[p] = image[p - flow[p]]``, bilinear, edge pixels repeated outside the image.
-
-    Moves the content of ``image`` by ``flow`` pixels when the flow is uniform; the flow is read at
-    the target pixel (the usual backward-warping approximation of a forward flow).
-
-    Args:
-        image: maps to move.
-        flow: displacement in pixels, channel 0 = column (x), channel 1 = row (y), as the flow labels.
-
-    Shapes:
-        image [*, C, H, W], flow [*, 2, H, W] -> [*, C, H, W]
-
-    Examples:
-        >>> image = torch.zeros(1, 1, 4, 4); image[..., 1, 1] = 1.0
-        >>> flow = torch.zeros(1, 2, 4, 4); flow[:, 0] = 2.0  # two pixels to the right
-        >>> backward_warp(image, flow)[0, 0, 1].tolist()
-        [0.0, 0.0, 0.0, 1.0]
-    """
-    if flow.shape[-3] != 2 or flow.shape[-2:] != image.shape[-2:] or flow.shape[:-3] != image.shape[:-3]:
-        raise ValueError(f"backward_warp needs image [*, C, H, W] and flow [*, 2, H, W] of the same * and (H, W); "
-                         f"got image {tuple(image.shape)} and flow {tuple(flow.shape)}.")
-    lead = image.shape[:-3]
-    x, f = image.reshape(-1, *image.shape[-3:]), flow.reshape(-1, *flow.shape[-3:])
-    h, w = x.shape[-2:]
-    rows = torch.arange(h, device=x.device, dtype=f.dtype)[:, None].expand(h, w)
-    cols = torch.arange(w, device=x.device, dtype=f.dtype)[None, :].expand(h, w)
-    # pixel centres in grid_sample's [-1, 1] coordinates (align_corners=False)
-    gx = (cols - f[:, 0] + 0.5) * (2.0 / w) - 1.0
-    gy = (rows - f[:, 1] + 0.5) * (2.0 / h) - 1.0
-    out = F.grid_sample(x, torch.stack([gx, gy], -1).to(x.dtype), mode="bilinear", padding_mode="border",
-                        align_corners=False)
-    return out.reshape(*lead, *out.shape[-3:])
+__all__ = ["PresentAnchoredDecoders"]
 
 
 def _zero_(layer: nn.Conv2d) -> None:
@@ -149,6 +115,9 @@ class PresentAnchoredDecoders(nn.Module):
         learned_flow: add the flow decoded from g (and the rigid head's) to the observed flow; False moves the
             present along the observed flow alone (the ego's odometry, the estimator's): for scenes unlike the
             training data, where the learned flow was measured to hurt (docs/LEARNING.md).
+        vehicle_motion: a tracker that moves each other car at the velocity it was seen moving from frame t-1 to t
+            (:class:`~pfp_rl.models.vehicle_motion.VehicleMotion`, ``decoder.vehicle_motion``), or None: the cars
+            move with the static scene. Needs ``odometry`` (the static scene's motion from t-1 to t) and ``warp``.
 
     Holds no weights of its own: the decoders and the heads are parts of the model (``"decoders"``,
     ``"present_heads"``, ``"rigid_flow"``, ``"odometry"``).
@@ -173,8 +142,13 @@ class PresentAnchoredDecoders(nn.Module):
                  pin_segmentation: bool = False, pin_footprint: bool = False, pin_argmax: bool = False,
                  warp_depth: bool = True,
                  ray_depth: RayCastDepth | None = None, depth_cast: RayCastDepth | None = None,
-                 depth_cast_weight: float = 0.0, learned_flow: bool = True) -> None:
+                 depth_cast_weight: float = 0.0, learned_flow: bool = True,
+                 vehicle_motion: VehicleMotion | None = None) -> None:
         super().__init__()
+        if vehicle_motion is not None and (odometry is None or not warp or present_index < 1):
+            raise ValueError("vehicle_motion tracks the cars against the static scene's motion from frame t-1 to t: "
+                             "it needs warp=True, an odometry and a frame before the present (present_index >= 1); "
+                             f"got warp={warp}, odometry={odometry is not None}, present_index={present_index}.")
         if not 0.0 <= depth_cast_weight <= 1.0:
             raise ValueError(f"depth_cast_weight is a weight in [0, 1], got {depth_cast_weight}.")
         if depth_cast_weight > 0 and depth_cast is None:
@@ -199,6 +173,7 @@ class PresentAnchoredDecoders(nn.Module):
         self.pin_argmax = pin_argmax
         self.ray_depth, self.learned_flow = ray_depth, learned_flow
         self.depth_cast, self.depth_cast_weight = depth_cast, float(depth_cast_weight)
+        self.vehicle_motion = vehicle_motion
 
     @staticmethod
     def zero_corrections(decoders: FutureDecoders, *, warp: bool) -> None:
@@ -209,9 +184,10 @@ class PresentAnchoredDecoders(nn.Module):
         if warp:
             _zero_(decoders.flow.head)
 
-    def present(self, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The present frame's own prediction: [*, S, 3, H, W] -> (logits [*, K, H, W], log-depth [*, 1, H, W])."""
-        frames, lead = flatten_batch(pixels[..., self.present_index, :, :, :], 3)
+    def present(self, pixels: torch.Tensor, frame: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The present frame's own prediction (or observed frame ``frame``'s):
+        [*, S, 3, H, W] -> (logits [*, K, H, W], log-depth [*, 1, H, W])."""
+        frames, lead = flatten_batch(pixels[..., self.present_index if frame is None else frame, :, :, :], 3)
         logits, depth = self.present_heads(self._encoder[0].encode_frames(frames, stage=self.present_stage))
         log_depth = depth.log() if self.ray_depth is None else self.ray_depth(logits.softmax(-3))
         return unflatten_batch(logits, lead), unflatten_batch(log_depth, lead)
@@ -225,7 +201,8 @@ class PresentAnchoredDecoders(nn.Module):
         return unflatten_batch(self.present_flow(previous, current), lead)
 
     def anchor(self, pixels: torch.Tensor, speed: torch.Tensor | None = None,
-               steering: torch.Tensor | None = None, *, with_odometry: bool = True) -> dict[str, torch.Tensor]:
+               steering: torch.Tensor | None = None, *, with_odometry: bool = True,
+               with_vehicles: bool = True) -> dict[str, torch.Tensor]:
         """What every future frame is anchored on, computed once from the context.
 
         Returns ``present`` (the present frame's logits and log-depth, [*, K + 1, H, W]), ``keep``
@@ -234,6 +211,9 @@ class PresentAnchoredDecoders(nn.Module):
         [*, S, 3, H, W] (and with ``odometry`` the speed and steering [*, S, 1]; only frame
         ``odometry_frame``'s are read). ``with_odometry=False`` leaves the odometry's flow out (imagined
         rollouts that add each step's own, :class:`~pfp_rl.envs.imagination.ActionOdometryImaginationStep`).
+        With ``vehicle_motion`` it adds the tracked cars, ``vehicles`` [*, N, H, W] and ``vehicle_velocity``
+        [*, N, 2] (:meth:`~pfp_rl.models.vehicle_motion.VehicleMotion.track`; frame t-1's speed and steering read),
+        unless ``with_vehicles=False``: the cars then move with the scene.
         """
         logits, log_depth = self.present(pixels)
         keep = torch.ones_like(log_depth)
@@ -246,9 +226,28 @@ class PresentAnchoredDecoders(nn.Module):
                 raise ValueError("This model's flow starts from the ego's odometry (decoder.odometry=True): pass "
                                  "'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
             i = self.odometry_frame
-            speed, steering = (x[..., i, :].to(observed.dtype) for x in (speed, steering))
-            observed = observed + self.odometry(speed, steering)
-        return {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
+            observed = observed + self.odometry(*(x[..., i, :].to(observed.dtype) for x in (speed, steering)))
+        anchor = {"present": torch.cat([logits, log_depth], dim=-3), "keep": keep, "observed_flow": observed}
+        if self.vehicle_motion is not None and with_vehicles:
+            anchor.update(self._tracked_vehicles(pixels, logits, speed, steering))
+        return anchor
+
+    def _tracked_vehicles(self, pixels: torch.Tensor, logits: torch.Tensor, speed: torch.Tensor | None,
+                          steering: torch.Tensor | None) -> dict[str, torch.Tensor]:
+        """``vehicle_motion``'s cars of the present frame, tracked against frame t-1 moved along the odometry's flow
+        of frame t-1's controls: [*, S, 3, H, W], logits [*, K, H, W], speed, steering [*, S, 1] -> ``vehicles``
+        [*, N, H, W], ``vehicle_velocity`` [*, N, 2]."""
+        if speed is None or steering is None:
+            raise ValueError("decoder.vehicle_motion tracks the cars against the ego's motion from frame t-1 to t: "
+                             "pass 'speed' and 'steering' [*, S, 1] (m/s, rad) beside the pixels.")
+        t = self.present_index
+        previous, _ = self.present(pixels, frame=t - 1)
+        scene = self.odometry(*(x[..., t - 1, :].to(logits.dtype) for x in (speed, steering)))
+        flat = [flatten_batch(x, 3)[0] for x in (logits, previous, scene)]
+        tracked = self.vehicle_motion.track(*flat)
+        lead = logits.shape[:-3]
+        return {"vehicles": unflatten_batch(tracked["vehicles"], lead),
+                "vehicle_velocity": tracked["vehicle_velocity"].reshape(*lead, *tracked["vehicle_velocity"].shape[-2:])}
 
     def corrections(self, g: torch.Tensor, *, depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """From future features g [*, C_d, h, w]: (logit correction [*, K, H, W], log-depth correction
@@ -268,17 +267,20 @@ class PresentAnchoredDecoders(nn.Module):
 
     def anchored_step(self, anchor: dict[str, torch.Tensor], seg_correction: torch.Tensor,
                       depth_correction: torch.Tensor, flow: torch.Tensor, displacement: torch.Tensor, *,
-                      cast: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+                      cast: bool = True, horizon: torch.Tensor | int = 0
+                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """One future frame: (segmentation logits, depth, flow, displacement from the present).
 
         ``displacement`` [*, 2, H, W] is the previous frame's (zeros before the first): the steps' flows
         compose into one field per horizon and the present is sampled once from it, since repeated
         bilinear resampling would blur thin lane markings away within a few steps. ``cast=False`` leaves
-        ``depth_cast_weight``'s ray cast out (rollouts that do not read depth).
+        ``depth_cast_weight``'s ray cast out (rollouts that do not read depth). ``horizon`` (int, or [*, 1]) is the
+        frame's index after the present, which ``vehicle_motion`` moves the tracked cars by (0: not at all).
         """
         flow = (flow + anchor["observed_flow"]) * anchor["keep"]  # the pinned class neither moves nor flows
         present = anchor["present"]
         k = present.shape[-3] - 1
+        before = displacement
         if self.warp:
             moving = flow.detach() if self.detach_warp else flow
             displacement = moving + backward_warp(displacement, moving)
@@ -286,6 +288,8 @@ class PresentAnchoredDecoders(nn.Module):
             present = torch.cat([moved, present[..., moved.shape[-3]:, :, :]], dim=-3)  # the depth kept, or none
         log_depth = present[..., k:, :, :] + depth_correction
         logits = present[..., :k, :, :] + seg_correction
+        if self.vehicle_motion is not None and "vehicles" in anchor:
+            logits, flow = self._moved_vehicles(logits, flow, displacement, before, anchor, horizon)
         if self.pin_segmentation:
             e = self.pinned_class
             logits = torch.cat([logits[..., :e, :, :], anchor["present"][..., e : e + 1, :, :], logits[..., e + 1 :, :, :]],
@@ -299,6 +303,21 @@ class PresentAnchoredDecoders(nn.Module):
             log_depth = w * self.depth_cast(logits.softmax(-3)) + (1.0 - w) * log_depth
         return logits, log_depth.exp().clamp_min(self.MIN_DEPTH), flow, displacement
 
+    def _moved_vehicles(self, logits: torch.Tensor, flow: torch.Tensor, displacement: torch.Tensor,
+                        previous_displacement: torch.Tensor, anchor: dict[str, torch.Tensor],
+                        horizon: torch.Tensor | int) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`~pfp_rl.models.vehicle_motion.VehicleMotion.move` over any leading dims: logits [*, K, H, W],
+        flow, displacement, previous_displacement [*, 2, H, W] -> (logits, flow)."""
+        lead = logits.shape[:-3]
+        if isinstance(horizon, torch.Tensor):
+            horizon = horizon.reshape(-1, 1)
+        moved = self.vehicle_motion.move(*(flatten_batch(x, 3)[0] for x in (logits, flow, displacement,
+                                                                               previous_displacement,
+                                                                               anchor["vehicles"])),
+                                         anchor["vehicle_velocity"].reshape(-1, *anchor["vehicle_velocity"].shape[-2:]),
+                                         horizon)
+        return tuple(unflatten_batch(x, lead) for x in moved)
+
     def _argmax_pinned(self, logits: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """``pin_argmax``: the present logits on the present's argmax pixels of the pinned class, and its logit
         :attr:`SUPPRESSION` below the others' maximum elsewhere. [*, K, H, W] (both) -> [*, K, H, W]."""
@@ -310,10 +329,11 @@ class PresentAnchoredDecoders(nn.Module):
         return torch.cat([logits[..., :e, :, :], pinned, logits[..., e + 1 :, :, :]], dim=-3)
 
     def step(self, g: torch.Tensor, anchor: dict[str, torch.Tensor], displacement: torch.Tensor, *,
-             depth: bool = True) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+             depth: bool = True, horizon: torch.Tensor | int = 0
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """:meth:`anchored_step` from one future feature g [*, C_d, h, w] (imagined rollouts); ``depth=False``:
         the depth returned is the present's, moved but not corrected (see :meth:`corrections`)."""
-        return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement, cast=depth)
+        return self.anchored_step(anchor, *self.corrections(g, depth=depth), displacement, cast=depth, horizon=horizon)
 
     def ego_flows(self, ego_speed: torch.Tensor, ego_steering: torch.Tensor) -> torch.Tensor:
         """The odometry's flow of each forecast frame's controls (``decoder.odometry_controls="predicted"``):
@@ -338,6 +358,7 @@ class PresentAnchoredDecoders(nn.Module):
         outputs = []
         for i in range(g.shape[-4]):
             step = anchor if ego is None else dict(anchor, observed_flow=anchor["observed_flow"] + ego[..., i, :, :, :])
-            *frame, displacement = self.anchored_step(step, *(c[..., i, :, :, :] for c in corrections), displacement)
+            *frame, displacement = self.anchored_step(step, *(c[..., i, :, :, :] for c in corrections), displacement,
+                                                      horizon=i + 1)
             outputs.append(frame)
         return tuple(torch.stack(frames, dim=-4) for frames in zip(*outputs))

@@ -88,7 +88,9 @@ class EgoControlForecast(nn.Module):
     over the last frame (a dataset's frame t-1). With ``top_speed`` (m/s, ``decoder.forecast_top_speed``) the
     forecast's residuals on the last controls fade out linearly from ``top_speed`` to ``1.5 * top_speed``, where
     the forecast is the last controls; ``gain`` (``decoder.forecast_gain``, in [0, 1]) scales what is left of them,
-    and ``speed_gain`` (``decoder.forecast_speed_gain``) the speed's once more.
+    and ``speed_gain`` (``decoder.forecast_speed_gain``) the speed's once more. With ``stopped_speed`` (m/s,
+    ``decoder.forecast_stopped_speed``) the speed's residuals also fade in linearly from none at that last speed
+    (and below) to full at twice it.
 
     Shapes:
         dynamics [*, S, C_d, h, w], command [*, S'] (S' > present_index) or [*], speed and steering
@@ -96,10 +98,10 @@ class EgoControlForecast(nn.Module):
     """
 
     def __init__(self, predictor: EgoControlEnsemble, *, present_index: int, top_speed: float | None = None,
-                 gain: float = 1.0, speed_gain: float = 1.0) -> None:
+                 gain: float = 1.0, speed_gain: float = 1.0, stopped_speed: float | None = None) -> None:
         super().__init__()
         self.predictor, self.present_index, self.top_speed = predictor, present_index, top_speed
-        self.gain, self.speed_gain = gain, speed_gain
+        self.gain, self.speed_gain, self.stopped_speed = gain, speed_gain, stopped_speed
 
     def forward(self, dynamics: torch.Tensor, command: torch.Tensor, speed: torch.Tensor,
                 steering: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,14 +109,17 @@ class EgoControlForecast(nn.Module):
         command = _present_command(command, len(lead), p)
         last_speed, last_steering = speed[..., p - 1, :], steering[..., p - 1, :]
         forecast = self.predictor(dynamics[..., p, :, :, :].detach(), command, last_speed, last_steering)
-        if self.top_speed is None and self.gain == 1.0 and self.speed_gain == 1.0:
+        if self.top_speed is None and self.gain == 1.0 and self.speed_gain == 1.0 and self.stopped_speed is None:
             return forecast
         weight = torch.full_like(last_speed, self.gain).unsqueeze(-2)
         if self.top_speed is not None:  # full residuals up to top_speed, none from 1.5 x: the last controls there
             fade = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0)
             weight = weight * fade.unsqueeze(-2)
+        speed_weight = self.speed_gain * weight
+        if self.stopped_speed is not None:  # none at or below stopped_speed, full from twice it: a waiting ego waits
+            speed_weight = speed_weight * ((last_speed - self.stopped_speed) / self.stopped_speed).clamp(0.0, 1.0).unsqueeze(-2)
         speed_out, steering_out = forecast
-        return (_shrunk(speed_out, last_speed, self.speed_gain * weight), _shrunk(steering_out, last_steering, weight))
+        return _shrunk(speed_out, last_speed, speed_weight), _shrunk(steering_out, last_steering, weight)
 
 
 def _shrunk(forecast: torch.Tensor, last: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -66,6 +66,9 @@ class PlanningPolicy(HistoryPolicy):
         prior, residual_cost, prior_margin: plan residuals on the action of this policy (see above); None:
             absolute actions. The margin is in reward units (:class:`SceneReward`: 1 is 0.1 of collision risk or
             0.5 of off-road mass on the ego's ring for one step).
+        vehicle_motion: imagine the other cars at their tracked velocities where the model tracks them
+            (``decoder.vehicle_motion``); off by default: on 16 tune intersection episodes it added 140 ms per
+            decision (309 ms against 168) and no fewer collisions (docs/DRIVING.md).
 
     Reads ``"pixels"`` [*, 3, H, W] and ``"is_init"``; writes ``"action"`` [*, 2].
     """
@@ -75,7 +78,7 @@ class PlanningPolicy(HistoryPolicy):
                  gamma: float = 0.99, lmbda: float = 0.95, latent: Literal["mean", "sample"] = "mean",
                  reward: SceneReward | None = None, kinematics: EgoKinematics | None = None,
                  prior: TensorDictModuleBase | None = None, residual_cost: float | Sequence[float] = 1.0,
-                 prior_margin: float = 1.0) -> None:
+                 prior_margin: float = 1.0, vehicle_motion: bool = False) -> None:
         super().__init__(model)
         if not model.io.action_conditioned and kinematics is None:
             raise ValueError(
@@ -91,7 +94,7 @@ class PlanningPolicy(HistoryPolicy):
             raise ValueError(f"top_k must be in [1, num_candidates={num_candidates}], got {top_k}.")
         self.world = PFPWorldModelEnv(model, reward=reward, outputs=("segmentation", "flow"), observe_predictions=False,
                                       kinematics=kinematics, residual_actions=prior is not None,
-                                      residual_cost=residual_cost)
+                                      residual_cost=residual_cost, vehicle_motion=vehicle_motion)
         self.prior, self.prior_margin = prior, float(prior_margin)
         horizon = horizon or model.io.data.future_frames
         common = dict(planning_horizon=horizon, optim_steps=optim_steps, num_candidates=num_candidates, top_k=top_k)

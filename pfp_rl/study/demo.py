@@ -5,7 +5,9 @@
     OUT/data/<scenario>, OUT/data/test_<scenario>   training and held-out expert datasets
     OUT/run/                                        the world model's training run (checkpoints, logs)
     OUT/forecast/                                   the same model with the ego's control forecast fitted on it
-                                                    (pfp-rl fit-forecast): the demo's model
+                                                    (pfp-rl fit-forecast)
+    OUT/model.pt                                    the demo's model: that one with the shipped model's
+                                                    weight-free switches (SHIPPED_DECODER_SWITCHES)
     OUT/run/eval/eval.md, eval.json                 Tables 1, 2 and 4 with the Repeat-frame baseline
     OUT/shipped_eval/eval.md, eval.json             the same for the shipped model, on the same windows
     OUT/run/pictures/sequence_<i>.png, .gif         sampled futures (Figs. 4-5)
@@ -25,7 +27,8 @@ from pathlib import Path
 import torch
 
 from pfp_rl.config.pfp_config import PFPConfig
-from pfp_rl.config.presets import EGO_CLASS
+from pfp_rl.config.presets import EGO_CLASS, SHIPPED_DECODER_SWITCHES
+from pfp_rl.training.checkpoint import export_weights
 from pfp_rl.training.forecast_run import ForecastFitSettings
 
 __all__ = ["DemoSize", "DEMO_SIZES", "run_demo"]
@@ -112,6 +115,7 @@ def run_demo(out: str | Path = "pfp_demo", *, quick: bool = False, device: str |
                        f"steps on {size.forecast.windows} windows)")
         ckpt = _fit_forecast(world, train_paths, out / "forecast", size.forecast, device=device, progress=progress)
         times["fit_forecast"] = time.monotonic() - start
+    ckpt = export_weights(ckpt, out / "model.pt", decoder=SHIPPED_DECODER_SWITCHES)  # as the shipped model is
 
     start = _stage(f"{stages - 1}/{stages} evaluate on {size.eval_sequences} held-out sequences")
     report, md, js = _evaluate(ckpt, test_paths, run_dir / "eval", size, device=device)

@@ -210,7 +210,8 @@ def checkpoint_config(payload: dict[str, Any], *, source: str = "the checkpoint"
 WEIGHT_FREE_DECODER_OPTIONS: tuple[str, ...] = ("warp_depth", "detach_warp", "pin_segmentation", "pin_footprint",
                                                 "pin_argmax", "present_depth", "depth_cast_weight", "learned_flow",
                                                 "forecast_top_speed", "forecast_gain",
-                                                "forecast_speed_gain")
+                                                "forecast_speed_gain", "forecast_stopped_speed", "vehicle_motion",
+                                                "vehicle_top_speed")
 """Decoder options that change how the weights are used, not which weights there are."""
 
 FINE_TUNING_MAY_CHANGE: tuple[str, ...] = ("train", "name", *(f"decoder.{o}" for o in WEIGHT_FREE_DECODER_OPTIONS))

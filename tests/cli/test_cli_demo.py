@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from pfp_rl.cli import build_parser
 from pfp_rl.cli.train import parse_overrides
@@ -83,8 +84,11 @@ def test_quick_demo_runs_end_to_end(quick_demo):
     summary = json.loads((out / "demo_summary.json").read_text())
     for key in ("checkpoint", "world_model", "eval_markdown", "eval_json"):
         assert Path(summary[key]).exists(), key
-    assert Path(summary["checkpoint"]) == out / "forecast" / "checkpoints" / "latest.pt"  # the world model + its fit
-    assert load_model(summary["checkpoint"]).config.decoder.odometry_controls == "predicted"
+    assert Path(summary["checkpoint"]) == out / "model.pt"  # the world model + its fit, with the shipped switches
+    demo_model, fitted = load_model(summary["checkpoint"]), load_model(out / "forecast" / "checkpoints" / "latest.pt")
+    assert demo_model.config.decoder.odometry_controls == "predicted"
+    assert demo_model.config.decoder.vehicle_motion and demo_model.config.decoder.forecast_stopped_speed == 0.5
+    assert all(torch.equal(a, b) for a, b in zip(demo_model.state_dict().values(), fitted.state_dict().values()))
     assert "fit_forecast" in summary["seconds"] and "against the last controls'" in proc.stdout
     assert Path(summary["pictures"][0]).exists() and Path(summary["pictures"][0]).with_suffix(".gif").exists()
     assert "Repeat frame" in Path(summary["eval_markdown"]).read_text()

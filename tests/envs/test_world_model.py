@@ -397,3 +397,46 @@ def test_plan_return_scores_fixed_plans_as_the_env_steps_them():
                            for i in range(2)])
     assert scored.shape == (2, 1) and torch.allclose(scored, stepped, atol=1e-5)
     assert (state == before).all()  # the state it started from is left as it was
+
+
+def test_imagined_cars_move_as_the_model_moves_them():
+    config = CFG.replace(future={"action_conditioning": False}, decoder={
+        "present_path": "warp", "pinned_class": 4, "odometry": True, "odometry_controls": "predicted",
+        "vehicle_motion": True})
+    torch.manual_seed(0)
+    model = build_model(config).eval()
+    model.parts["odometry"].motion.weight.data.copy_(torch.tensor([[0.0, 0.5], [0.0, 0.0], [0.3, 0.0]]))
+    still = build_model(config.replace(decoder={"vehicle_motion": False})).eval()
+    still.load_state_dict(model.state_dict())
+    t, n_f = config.data.present_index, config.data.future_frames
+
+    def present(pixels, frame=None):  # road, and a car that moved 2 px right from frame t-1 to t
+        logits = torch.zeros(*pixels.shape[:-4], config.data.num_classes, H, W)
+        logits[..., 1, :, :] = 5.0
+        start = 4 if frame is None or frame == t else 2
+        logits[..., 3, 10, start : start + 3] = 10.0
+        return logits, torch.zeros(*pixels.shape[:-4], 1, H, W)
+
+    for path in (model.present_path, still.present_path):
+        path.present = present
+    context = _context(2).update({keys.SPEED: torch.full((2, T, 1), 8.0), keys.STEERING: torch.zeros(2, T, 1)})
+    with set_interaction_type(InteractionType.DETERMINISTIC):
+        state = PFPWorldModelEnv(model).reset(context.clone())
+        out = _rollout(PFPWorldModelEnv(model), state, n_f, torch.zeros(2))
+        own, unmoved = model(context.clone()), still(context.clone())
+    assert state[keys.ANCHOR_VEHICLES][:, 0, 10, 4:7].eq(1).all() and state[keys.ANCHOR_VEHICLES].sum() == 6
+    assert (state[keys.ANCHOR_VEHICLE_VELOCITY][:, 0].abs().sum(-1) > 1).all()  # the car moves, on the scene too
+    segmentation = own.get(keys.PRED_SEGMENTATION)
+    assert not torch.equal(segmentation.argmax(-3), unmoved.get(keys.PRED_SEGMENTATION).argmax(-3))
+    torch.testing.assert_close(out["next", keys.PRED_SEGMENTATION], segmentation, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out["next", keys.PRED_FLOW], own.get(keys.PRED_FLOW), atol=1e-4, rtol=1e-4)
+    with set_interaction_type(InteractionType.DETERMINISTIC):  # the planner's way: the cars move with the scene
+        with_scene = PFPWorldModelEnv(model, vehicle_motion=False)
+        scene_state = with_scene.reset(context.clone())
+        scene_out = _rollout(with_scene, scene_state, n_f, torch.zeros(2))
+    assert keys.ANCHOR_VEHICLES not in scene_state.keys(True)
+    torch.testing.assert_close(scene_out["next", keys.PRED_SEGMENTATION], unmoved.get(keys.PRED_SEGMENTATION),
+                               atol=1e-4, rtol=1e-4)
+    single = _context().update({keys.SPEED: torch.full((T, 1), 8.0), keys.STEERING: torch.zeros(T, 1)})
+    check_env_specs(PFPWorldModelEnv(model, context=single))
+    check_env_specs(PFPWorldModelEnv(model, context=single, kinematics=EgoKinematics()))

@@ -221,3 +221,22 @@ def test_the_ensemble_averages_its_members_and_its_gate_falls_back_to_the_last_c
     assert torch.equal(gated[0][..., 0], speed.expand(-1, 4)) and torch.equal(gated[1][..., 0], steering.expand(-1, 4))
     ensemble.familiarity.fit(z.repeat(16, 1, 1, 1) + 0.001 * torch.randn(32, 8, 8, 8))  # z itself: open
     assert all(torch.allclose(a, b) for a, b in zip(ensemble(z, command, speed, steering), mean))
+
+
+def test_below_the_stopped_speed_the_speed_forecast_holds_the_last_speed():
+    model, config = _model_forecasting_a_constant_step()  # the forecast: +1 m/s and +0.1 rad on the last controls
+    n_f, p = config.data.future_frames, config.data.present_index
+    floored = type(model)(config.replace(decoder={"forecast_stopped_speed": 0.5, "forecast_speed_gain": 0.5}),
+                          model.parts, "none")
+    batch = _batch(config)
+    steer = batch.get(keys.STEERING)[:, p - 1 : p, 0].expand(-1, n_f)
+    for last, speed_kept in ((0.0, 0.0), (0.5, 0.0), (0.75, 0.25), (1.0, 0.5), (6.0, 0.5)):  # times the speed gain
+        speed = batch.get(keys.SPEED).clone()
+        speed[:, p - 1] = last
+        with torch.no_grad():
+            out = floored(batch.clone().set(keys.SPEED, speed))
+        assert torch.allclose(out.get(keys.EGO_SPEED)[..., 0], torch.full((2, n_f), last + speed_kept)), last
+        assert torch.allclose(out.get(keys.EGO_STEERING)[..., 0], steer + 0.1)  # the steering's residuals stay
+    for bad in (0, -1.0, True, "slow"):
+        with pytest.raises(ValueError, match="forecast_stopped_speed is a speed in m/s > 0"):
+            config.replace(decoder={"forecast_stopped_speed": bad})

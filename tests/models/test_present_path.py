@@ -13,7 +13,8 @@ from pfp_rl.config import PFPConfig
 from pfp_rl.data.synthetic import random_batch
 from pfp_rl.models import build_model
 from pfp_rl.models.decoders import FutureDecoders
-from pfp_rl.models.present_path import PresentAnchoredDecoders, backward_warp
+from pfp_rl.models.present_path import PresentAnchoredDecoders
+from pfp_rl.models.warp import backward_warp
 from pfp_rl.models.rigid_flow import rigid_flow_field
 from pfp_rl.objectives import PFPLoss
 
