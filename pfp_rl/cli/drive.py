@@ -37,6 +37,9 @@ def add_parser(subparsers) -> None:
     p.add_argument("--top-k", type=positive_int, default=2, help="elite sequences kept per iteration (default 2)")
     p.add_argument("--optim-steps", type=positive_int, default=1,
                    help="planner iterations per decision (default 1; the defaults fit 200 ms on one CPU core)")
+    p.add_argument("--vehicle-motion", action="store_true",
+                   help="plan: imagine the other cars at their tracked velocities where the model tracks them "
+                        "(decoder.vehicle_motion); off by default: it cost 140 ms per decision and avoided no collision")
     p.add_argument("--prior", default=None, metavar="CKPT|none",
                    help="plan: search residuals on this imitation policy's actions and keep its action unless a "
                         "residual imagines a better future (PlanningPolicy's prior; default: the shipped imitation "
@@ -69,7 +72,10 @@ def run(args: argparse.Namespace) -> int:
     if args.policy == "plan":
         prior = None if args.prior == "none" else checkpoint_or_default(args.prior, "policy")
         planner_kwargs = dict(horizon=args.horizon, num_candidates=args.candidates, top_k=args.top_k,
-                              optim_steps=args.optim_steps, prior=prior)
+                              optim_steps=args.optim_steps, prior=prior, vehicle_motion=args.vehicle_motion)
+    elif args.vehicle_motion:
+        raise ValueError(f"--vehicle-motion is how a planner imagines the other cars: it needs --policy plan, got --policy "
+                         f"{args.policy}.")
     elif args.prior:
         raise ValueError(f"--prior is the imitation policy a planner corrects: it needs --policy plan, got --policy {args.policy}.")
     results = drive(

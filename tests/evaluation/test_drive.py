@@ -214,3 +214,20 @@ def test_a_prior_at_another_image_size_is_refused(checkpoint):
 
     with pytest.raises(ValueError, match=r"prior sees \(32, 32\) px .* world model \(64, 64\) px"):
         drive("plan", checkpoint=default_checkpoint("model"), prior=checkpoint, scenario="highway", episodes=1, max_steps=1)
+
+
+def test_the_planner_can_imagine_the_cars_moving(tmp_path, checkpoint):
+    config = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True,
+                                                        "vehicle_motion": True})
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "tracking.pt", model=build_model(config), rng=False)
+    results = drive("plan", checkpoint=path, prior=checkpoint, scenario="intersection", episodes=1, max_steps=2,
+                    num_candidates=6, top_k=2, optim_steps=1, vehicle_motion=True)
+    assert results[0].steps == 2
+
+
+def test_cli_drive_vehicle_motion_needs_the_planner(checkpoint, capsys):
+    from pfp_rl.cli import main
+
+    assert main(["drive", "--policy", "imitation", "--checkpoint", str(checkpoint), "--vehicle-motion"]) == 2
+    assert "--vehicle-motion is how a planner imagines the other cars" in capsys.readouterr().err
