@@ -39,7 +39,7 @@ def add_parser(subparsers) -> None:
                    help="planner iterations per decision (default 1; the defaults fit 200 ms on one CPU core)")
     p.add_argument("--vehicle-motion", action="store_true",
                    help="plan: imagine the other cars at their tracked velocities where the model tracks them "
-                        "(decoder.vehicle_motion); off by default: it cost 140 ms per decision and avoided no collision")
+                        "(decoder.vehicle_motion); off by default: it avoided no collision and costs 35-40 ms per decision")
     p.add_argument("--prior", default=None, metavar="CKPT|none",
                    help="plan: search residuals on this imitation policy's actions and keep its action unless a "
                         "residual imagines a better future (PlanningPolicy's prior; default: the shipped imitation "

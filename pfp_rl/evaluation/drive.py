@@ -114,7 +114,8 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
             "plan" (:class:`PlanningPolicy` with ``planner`` "cem" or "mppi" and ``planner_kwargs``).
         checkpoint / model: the trained model (a checkpoint path or the model itself); optional for
             the expert, where it only draws the imagined futures of the video.
-        scenario, seed, command: the highway env's (``make_highway_env``); episode k uses seed + k.
+        scenario, seed, command: the highway env's (``make_highway_env``); episode k uses seed + k, for the env and
+            for torch's generator (a planner's random candidates), so an episode drives the same alone or in a run.
         max_steps: cap on steps per episode (default: the scenario's time limit).
         image_size: view size when there is no model (else the model's).
         metres_per_pixel: view scale (default: the scenario's, as `pfp-rl collect` records expert data;
@@ -143,8 +144,10 @@ def drive(policy: PolicyName, *, checkpoint: str | Path | None = None, model: PF
     results = []
     for k in range(episodes):
         record = video_dir is not None and k < video_episodes
-        result, frames = _episode(env, actor, policy=policy, episode=k, steps_cap=steps_cap, limit=limit,
-                                  record=record)
+        with torch.random.fork_rng(devices=[]):  # a planner's random candidates: episode k's own, the caller's RNG kept
+            torch.manual_seed(seed + k)
+            result, frames = _episode(env, actor, policy=policy, episode=k, steps_cap=steps_cap, limit=limit,
+                                      record=record)
         results.append(result)
         if record:
             _write_video(Path(video_dir) / f"{policy}_{scenario}_ep{k}.gif", frames, model=model,

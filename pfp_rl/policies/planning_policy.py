@@ -67,8 +67,8 @@ class PlanningPolicy(HistoryPolicy):
             absolute actions. The margin is in reward units (:class:`SceneReward`: 1 is 0.1 of collision risk or
             0.5 of off-road mass on the ego's ring for one step).
         vehicle_motion: imagine the other cars at their tracked velocities where the model tracks them
-            (``decoder.vehicle_motion``); off by default: on 16 tune intersection episodes it added 140 ms per
-            decision (309 ms against 168) and no fewer collisions (docs/DRIVING.md).
+            (``decoder.vehicle_motion``); off by default: on 32 tune intersection episodes it collided as often
+            (9 of 32) and added 35-40 ms per decision (docs/DRIVING.md).
 
     Reads ``"pixels"`` [*, 3, H, W] and ``"is_init"``; writes ``"action"`` [*, 2].
     """

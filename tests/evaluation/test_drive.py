@@ -231,3 +231,16 @@ def test_cli_drive_vehicle_motion_needs_the_planner(checkpoint, capsys):
 
     assert main(["drive", "--policy", "imitation", "--checkpoint", str(checkpoint), "--vehicle-motion"]) == 2
     assert "--vehicle-motion is how a planner imagines the other cars" in capsys.readouterr().err
+
+
+def test_a_planned_episode_drives_the_same_alone_or_in_a_run(tmp_path, checkpoint):
+    config = PFPConfig.preset("debug").replace(decoder={"present_path": "warp", "pinned_class": 4, "odometry": True})
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path / "forecaster.pt", model=build_model(config), rng=False)
+    options = dict(checkpoint=path, prior=None, scenario="intersection", max_steps=4, num_candidates=6, top_k=2,
+                   optim_steps=1)
+    run = drive("plan", episodes=2, seed=3, **options)
+    alone = drive("plan", episodes=1, seed=4, **options)
+    assert (run[1].steps, run[1].reward, run[1].distance) == (alone[0].steps, alone[0].reward, alone[0].distance)
+    again = drive("plan", episodes=1, seed=4, **options)
+    assert again[0].reward == alone[0].reward
