@@ -309,8 +309,6 @@ class PresentAnchoredDecoders(nn.Module):
         """:meth:`~pfp_rl.models.vehicle_motion.VehicleMotion.move` over any leading dims: logits [*, K, H, W],
         flow, displacement, previous_displacement [*, 2, H, W] -> (logits, flow)."""
         lead = logits.shape[:-3]
-        if isinstance(horizon, torch.Tensor):
-            horizon = horizon.reshape(-1, 1)
         moved = self.vehicle_motion.move(*(flatten_batch(x, 3)[0] for x in (logits, flow, displacement,
                                                                                previous_displacement,
                                                                                anchor["vehicles"])),

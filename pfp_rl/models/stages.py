@@ -113,13 +113,18 @@ class EgoControlForecast(nn.Module):
             return forecast
         weight = torch.full_like(last_speed, self.gain).unsqueeze(-2)
         if self.top_speed is not None:  # full residuals up to top_speed, none from 1.5 x: the last controls there
-            fade = ((1.5 * self.top_speed - last_speed) / (0.5 * self.top_speed)).clamp(0.0, 1.0)
-            weight = weight * fade.unsqueeze(-2)
+            weight = weight * _ramp(last_speed, none_at=1.5 * self.top_speed, full_at=self.top_speed).unsqueeze(-2)
         speed_weight = self.speed_gain * weight
         if self.stopped_speed is not None:  # none at or below stopped_speed, full from twice it: a waiting ego waits
-            speed_weight = speed_weight * ((last_speed - self.stopped_speed) / self.stopped_speed).clamp(0.0, 1.0).unsqueeze(-2)
+            speed_weight = speed_weight * _ramp(last_speed, none_at=self.stopped_speed,
+                                                full_at=2.0 * self.stopped_speed).unsqueeze(-2)
         speed_out, steering_out = forecast
         return _shrunk(speed_out, last_speed, speed_weight), _shrunk(steering_out, last_steering, weight)
+
+
+def _ramp(value: torch.Tensor, *, none_at: float, full_at: float) -> torch.Tensor:
+    """0 at ``none_at``, 1 at ``full_at``, linear between and flat beyond (either may be the larger)."""
+    return ((value - none_at) / (full_at - none_at)).clamp(0.0, 1.0)
 
 
 def _shrunk(forecast: torch.Tensor, last: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
