@@ -179,6 +179,11 @@ class DrivingSession:
                 for name in ("acceleration_range", "steering_range")}
 
     @property
+    def speed_limit(self) -> float:
+        """The fastest speed limit (m/s) of the road's lanes (highway-env's ``lane.speed_limit``)."""
+        return max(float(lane.speed_limit) for lane in self.env.unwrapped.road.network.lanes_list())
+
+    @property
     def frame_limit(self) -> int:
         """The episode's time limit in frames (:func:`time_limit_frames`)."""
         return time_limit_frames(self.env, self.frame_rate)

@@ -18,6 +18,12 @@ highway-env's ``ContinuousAction`` maps an action a in [-1, 1] linearly onto a r
   the head's own acceleration plus a correction of its speed error over h frames (0.8 s at 5 Hz, N_c = 5).
   Both ranges and the frame rate are read off the env (:func:`action_ranges`).
 
+  With ``speed_range`` (m/s) the speed the P-controller steers towards, ``v_hat + lookahead * vdot_hat``, is
+  first clipped into that range; :func:`action_ranges` reads ``(0, the road's speed limit)`` off the env. The
+  head extrapolates its speed linearly; unbounded, that line goes below 0, where highway-env's kinematics drive
+  backwards, and past the road's limit (at the intersection, whose limit and expert cruise speed are 10 m/s, the
+  shipped policy reached 14 m/s).
+
 Examples:
     >>> import torch
     >>> controls_to_action(torch.tensor([[5.0]]), torch.tensor([[0.0]]), torch.tensor([[0.3927]]))
@@ -37,11 +43,12 @@ AccelerationMode = Literal["p_control", "predicted"]
 
 
 def action_ranges(env: EnvBase) -> dict[str, tuple[float, float] | int]:
-    """``acceleration_range``, ``steering_range`` and ``frame_rate`` of a highway env (defaults if unknown)."""
+    """``acceleration_range``, ``steering_range``, ``frame_rate`` and ``speed_range`` (from 0 to the fastest speed
+    limit of the road's lanes) of a highway env (the action type's defaults and no speed range if unknown)."""
     session = driving_session(env)
     if session is None:
         return {"acceleration_range": ACCELERATION_RANGE, "steering_range": STEERING_RANGE}
-    return {**session.action_ranges, "frame_rate": int(session.frame_rate)}
+    return {**session.action_ranges, "frame_rate": int(session.frame_rate), "speed_range": (0.0, session.speed_limit)}
 
 
 def p_control_constants(control_horizon: int, frame_rate: float) -> dict[str, float]:
@@ -66,6 +73,7 @@ def controls_to_action(
     speed: torch.Tensor, acceleration: torch.Tensor, steering: torch.Tensor, *, current_speed: torch.Tensor | None = None,
     mode: AccelerationMode = "p_control", speed_gain: float = 1.0, lookahead: float = 1.0, frame_rate: float = 5.0,
     acceleration_range: tuple[float, float] = ACCELERATION_RANGE, steering_range: tuple[float, float] = STEERING_RANGE,
+    speed_range: tuple[float, float] | None = None,
 ) -> torch.Tensor:
     """The control head's outputs -> highway-env's normalised action (see the module docstring).
 
@@ -74,7 +82,10 @@ def controls_to_action(
     """
     if mode == "p_control":
         v = speed if current_speed is None else current_speed.to(speed.dtype)
-        accel = speed_gain * (speed + lookahead * acceleration - v)
+        target = speed + lookahead * acceleration
+        if speed_range is not None:
+            target = target.clamp(*speed_range)
+        accel = speed_gain * (target - v)
     elif mode == "predicted":
         accel = acceleration * frame_rate
     else:

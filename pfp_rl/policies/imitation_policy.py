@@ -43,10 +43,11 @@ class ImitationPolicy(HistoryPolicy):
     Args:
         model: a trained :class:`~pfp_rl.models.PFPModel`; only perception, dynamics and the control
             head run (no future rollout).
-        mode, speed_gain, lookahead, frame_rate, acceleration_range, steering_range: the control ->
+        mode, speed_gain, lookahead, frame_rate, acceleration_range, steering_range, speed_range: the control ->
             action mapping of :func:`controls_to_action`; :meth:`for_env` reads the ranges and the frame
-            rate from a highway env. ``speed_gain`` and ``lookahead`` default to
-            :func:`p_control_constants` of the model's control horizon and ``frame_rate``.
+            rate from a highway env, the speed range as 0 to the road's speed limit (None: unbounded).
+            ``speed_gain`` and ``lookahead`` default to :func:`p_control_constants` of the model's control
+            horizon and ``frame_rate``.
 
     Reads ``"pixels"`` [*, 3, H, W], ``"command"`` [*], ``"is_init"`` and (if present; needed by a head with
     ``control.speed_input``) ``"speed"`` [*, 1]; writes ``"action"`` [*, 2] and the ``("control", ...)`` outputs [*, 1].
@@ -55,15 +56,20 @@ class ImitationPolicy(HistoryPolicy):
     def __init__(self, model: PFPModel, *, mode: AccelerationMode = "p_control", speed_gain: float | None = None,
                  lookahead: float | None = None, frame_rate: float = 5.0,
                  acceleration_range: tuple[float, float] = ACCELERATION_RANGE,
-                 steering_range: tuple[float, float] = STEERING_RANGE) -> None:
+                 steering_range: tuple[float, float] = STEERING_RANGE,
+                 speed_range: tuple[float, float] | None = None) -> None:
         super().__init__(model)
         if mode not in ("p_control", "predicted"):
             raise ValueError(f"Unknown acceleration mode {mode!r}; expected 'p_control' or 'predicted'.")
+        if speed_range is not None and not (len(speed_range) == 2 and speed_range[0] < speed_range[1]):
+            raise ValueError(f"speed_range is (lowest, highest) in m/s with lowest < highest, got {speed_range!r}; "
+                             "pass None for no bound.")
         derived = p_control_constants(model.io.data.control_horizon, frame_rate)
         speed_gain = derived["speed_gain"] if speed_gain is None else speed_gain
         lookahead = derived["lookahead"] if lookahead is None else lookahead
         self.mapping = dict(mode=mode, speed_gain=speed_gain, lookahead=lookahead, frame_rate=frame_rate,
-                            acceleration_range=tuple(acceleration_range), steering_range=tuple(steering_range))
+                            acceleration_range=tuple(acceleration_range), steering_range=tuple(steering_range),
+                            speed_range=None if speed_range is None else tuple(float(v) for v in speed_range))
         self.actor = model.control_actor()
         self.in_keys = [keys.PIXELS, keys.COMMAND, keys.IS_INIT, keys.SPEED]
         self.out_keys = [keys.ACTION, keys.CONTROL_SPEED, keys.CONTROL_ACCELERATION, keys.CONTROL_STEERING,

@@ -75,6 +75,29 @@ def test_action_ranges_come_from_the_highway_env():
     assert ranges["acceleration_range"] == (-5.0, 5.0)
     assert ranges["steering_range"] == pytest.approx((-math.pi / 4, math.pi / 4))
     assert ranges["frame_rate"] == 5
+    assert ranges["speed_range"] == (0.0, 30.0)  # highway-v0's lanes: 30 m/s
+    junction = make_highway_env("intersection", image_size=SIZE)
+    assert action_ranges(junction)["speed_range"] == (0.0, 10.0)
+
+
+def test_the_p_controller_steers_towards_a_speed_within_the_speed_range(model):
+    one = lambda x: torch.tensor([[x]])  # noqa: E731
+    constants = p_control_constants(5, 5)  # gain 1.25 /s, 4 frames ahead
+    # the head's line reaches 9 + 4 * 1 = 13 m/s; the limit is 10: a = 1.25 * (10 - 9) = 1.25 m/s^2, 0.25 of the range
+    action = controls_to_action(one(9.0), one(1.0), one(0.0), current_speed=one(9.0), speed_range=(0.0, 10.0), **constants)
+    torch.testing.assert_close(action, torch.tensor([[0.25, 0.0]]))
+    unbounded = controls_to_action(one(9.0), one(1.0), one(0.0), current_speed=one(9.0), **constants)
+    torch.testing.assert_close(unbounded, torch.tensor([[1.0, 0.0]]))  # 5 m/s^2, the top of the range
+    # a line into reverse (0 - 4 * 0.5 = -2 m/s) stops at 0: brake from 0.5 m/s, and no push backwards once stopped
+    action = controls_to_action(one(0.0), one(-0.5), one(0.0), current_speed=one(0.5), speed_range=(0.0, 10.0), **constants)
+    torch.testing.assert_close(action[..., :1], torch.tensor([[-0.125]]))
+    action = controls_to_action(one(0.0), one(-0.5), one(0.0), current_speed=one(0.0), speed_range=(0.0, 10.0), **constants)
+    torch.testing.assert_close(action[..., :1], torch.tensor([[0.0]]))
+    # a policy for the env bounds its speed by the env's; the bound must be a range
+    assert ImitationPolicy.for_env(model, _env()).mapping["speed_range"] == (0.0, 30.0)
+    assert ImitationPolicy(model).mapping["speed_range"] is None
+    with pytest.raises(ValueError, match="speed_range"):
+        ImitationPolicy(model, speed_range=(5.0, 5.0))
 
 
 def test_frame_history_repeats_the_first_frame_and_restarts_per_env():
