@@ -17,12 +17,17 @@ frame history is full):
   decision, the search over residuals and the test of the best residual against the prior;
 * ``planning_cem_large``: the same with a budget typical of torchrl's examples (:data:`LARGE_PLANNER`:
   64 candidates, top 8, 3 iterations, horizon 10 = 1920 candidate-steps), for scale;
-* ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale.
+* ``env_step``: one step of the real env (bird's-eye rendering and labels), for scale;
+* with ``--shipped``, instead of the preset's fresh models: ``imitation_shipped`` and ``planning_shipped``, what
+  ``pfp-rl drive --policy imitation`` and ``--policy plan`` run with their defaults on the shipped checkpoints
+  (``cpu_policy.pt``, and ``cpu.pt`` correcting it), built by :func:`pfp_rl.evaluation.drive.make_policy`, on an
+  env at their image size.
 
 Reported: milliseconds per decision, the fraction of the budget used, decisions per second.
 
     python benchmarks/decision_latency.py
     python benchmarks/decision_latency.py --quick --preset debug
+    python benchmarks/decision_latency.py --threads 1 --shipped --scenario intersection
 """
 from __future__ import annotations
 
@@ -40,7 +45,11 @@ from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.envs.highway import make_highway_env  # noqa: E402
 from pfp_rl.models import build_model  # noqa: E402
+from pfp_rl.envs.scene_reward import SceneReward  # noqa: E402
+from pfp_rl.evaluation.drive import make_policy  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
+from pfp_rl.study import default_checkpoint  # noqa: E402
+from pfp_rl.training.checkpoint import load_model  # noqa: E402
 
 LARGE_PLANNER = dict(num_candidates=64, top_k=8, optim_steps=3, horizon=10)
 
@@ -53,14 +62,39 @@ def planner_defaults() -> dict[str, Any]:
             ("planner", "horizon", "optim_steps", "num_candidates", "top_k", "latent")}
 
 
+def preset_policies(config: PFPConfig, env) -> dict[str, Any]:
+    """Fresh models of ``config``: the imitation policy and the planners (see the module docstring)."""
+    imitation = ImitationPolicy.for_env(build_model(config), env)
+    planning_model = build_model(config.replace(future={"action_conditioning": True}))
+    policies = {"imitation": imitation, "planning_cem": PlanningPolicy(planning_model),
+                "planning_cem_large": PlanningPolicy(planning_model, **LARGE_PLANNER)}
+    odometry_model = build_model(config)
+    if odometry_model.io.odometry and odometry_model.present_path is not None:
+        policies["planning_odometry"] = PlanningPolicy.for_env(odometry_model, env)
+        prior = ImitationPolicy.for_env(build_model(config), env)
+        policies["planning_odometry_prior"] = PlanningPolicy.for_env(odometry_model, env, prior=prior)
+    return policies
+
+
+def shipped_policies(shipped: dict[str, Any], env) -> dict[str, Any]:
+    """``pfp-rl drive``'s imitation and plan policies with their defaults on the shipped checkpoints."""
+    reward = SceneReward.from_bev_spec(env.session.spec)
+    return {"imitation_shipped": make_policy("imitation", shipped["policy"], env),
+            "planning_shipped": make_policy("plan", shipped["model"], env, reward=reward, prior=shipped["policy"])}
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = base_parser(__doc__.splitlines()[0], default_out="decision_latency.json")
     parser.add_argument("--scenario", default="highway")
     parser.add_argument("--frame-rate", type=int, default=5, help="the env's policy frequency, Hz")
+    parser.add_argument("--shipped", action="store_true", help="time drive's imitation and plan policies on the "
+                        "shipped checkpoints, not the preset's fresh models")
     args = parse(parser, argv)
     repeats = repeats_of(args)
     config = PFPConfig.preset(args.preset)
-    env = make_highway_env(args.scenario, image_size=tuple(config.data.image_size), frame_rate=args.frame_rate)
+    shipped = {role: load_model(default_checkpoint(role)) for role in ("model", "policy")} if args.shipped else {}
+    image_size = tuple((shipped["model"].io.data if shipped else config.data).image_size)
+    env = make_highway_env(args.scenario, image_size=image_size, frame_rate=args.frame_rate)
     ranges = action_ranges(env)
     frame_rate = float(ranges.get("frame_rate", args.frame_rate))
     budget = 1.0 / frame_rate
@@ -69,17 +103,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     obs = obs.select(keys.PIXELS, keys.COMMAND, keys.SPEED, keys.STEERING, keys.IS_INIT)
 
     torch.manual_seed(0)
-    imitation = ImitationPolicy.for_env(build_model(config), env)
-    planning_config = config.replace(future={"action_conditioning": True})
-    planning_model = build_model(planning_config)
-    planning = PlanningPolicy(planning_model)
-    planning_large = PlanningPolicy(planning_model, **LARGE_PLANNER)
-    policies = {"imitation": imitation, "planning_cem": planning, "planning_cem_large": planning_large}
-    odometry_model = build_model(config)
-    if odometry_model.io.odometry and odometry_model.present_path is not None:
-        policies["planning_odometry"] = PlanningPolicy.for_env(odometry_model, env)
-        prior = ImitationPolicy.for_env(build_model(config), env)
-        policies["planning_odometry_prior"] = PlanningPolicy.for_env(odometry_model, env, prior=prior)
+    policies = shipped_policies(shipped, env) if shipped else preset_policies(config, env)
     # Fill the frame histories (the first call of an episode repeats the first frame).
     for policy in policies.values():
         first = obs.clone()
@@ -95,7 +119,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     timings = interleaved(fns, repeats=repeats, min_time=0.0)
     env.close() if hasattr(env, "close") else None
     results: dict[str, Any] = {
-        "preset": args.preset, "scenario": args.scenario, "policy_frequency_hz": frame_rate,
+        "preset": None if args.shipped else args.preset, "shipped": args.shipped, "scenario": args.scenario,
+        "policy_frequency_hz": frame_rate,
         "budget_s": budget, "planner": planner_defaults(), "large_planner": LARGE_PLANNER, "timings": timings,
         "latency_s": {name: t.median for name, t in timings.items()},
         "of_budget": {name: t.median / budget for name, t in timings.items()},
@@ -103,7 +128,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     rows = [{"candidate": name, "ms": t.median * 1e3, "iqr_ms": (t.q75 - t.q25) * 1e3,
              "of_budget": t.median / budget, "decisions/s": 1 / t.median} for name, t in timings.items()]
-    print_table(f"Decision latency, preset {args.preset!r}, {args.scenario} at {frame_rate:g} Hz (budget "
+    models = "the shipped checkpoints" if args.shipped else f"preset {args.preset!r}"
+    print_table(f"Decision latency, {models}, {args.scenario} at {frame_rate:g} Hz (budget "
                 f"{budget * 1e3:.0f} ms), {repeats} repeats (medians); CEM {results['planner']}, large {LARGE_PLANNER}", rows)
     path = write_json(args.out, benchmark="decision_latency", args=args, results=results)
     print(f"\nwrote {path}")

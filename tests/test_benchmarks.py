@@ -109,6 +109,23 @@ def test_decision_latency_json(quick_results):
 
 
 @pytest.mark.slow
+def test_decision_latency_times_the_shipped_policies(tmp_path):
+    """--shipped times what pfp-rl drive runs with its defaults on the shipped checkpoints, at their image size."""
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "decision_latency.py"), "--quick", "--preset", "debug", "--shipped",
+         "--scenario", "intersection", "--out", str(tmp_path / "decision_latency.json")],
+        cwd=ROOT, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")},
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    r = _load(tmp_path, "decision_latency")
+    assert set(r["latency_s"]) == {"imitation_shipped", "planning_shipped", "env_step"}
+    assert r["shipped"] is True and r["preset"] is None
+    # the planner runs the prior's own decision and more: it cannot be faster than the prior alone
+    assert r["latency_s"]["planning_shipped"] > r["latency_s"]["imitation_shipped"] > 0
+
+
+@pytest.mark.slow
 def test_collection_speed_json(quick_results):
     r = _load(quick_results, "collection_speed")
     per = r["per_scenario"]["highway"]
