@@ -292,8 +292,8 @@ class DecoderConfig:
     """With ``odometry_controls="predicted"``: the last speed (m/s) at and below which the speed forecast's residuals
     do not apply, so that a stopped ego is forecast to stay as slow as it is; they fade in linearly to full at twice
     it. The training windows hold almost no waits, and on held-out junction windows that start stopped the speed
-    forecast's error is above the last speed's (docs/LEARNING.md, "A stopped ego stays stopped"). None: no floor.
-    No weights."""
+    forecast's error is above the last speed's, and between 1 and 3 m/s too (docs/LEARNING.md, "A stopped ego stays
+    stopped", "A slow ego stays slow": the shipped model has 1.5). None: no floor. No weights."""
     forecast_members: int = 1
     """With ``odometry_controls="predicted"``: how many :class:`~pfp_rl.models.ego_motion.EgoControlPredictor` s the
     forecast averages (:class:`~pfp_rl.models.ego_motion.EgoControlEnsemble`; ``pfp-rl fit-forecast`` fits each on

@@ -66,9 +66,9 @@ PRESET_PARTS: dict[str, dict[str, dict[str, Any]]] = {
 }
 """Per preset, per config part, the fields that differ from the part's defaults."""
 
-SHIPPED_DECODER_SWITCHES: dict[str, Any] = {"vehicle_motion": True, "forecast_stopped_speed": 0.5}
+SHIPPED_DECODER_SWITCHES: dict[str, Any] = {"vehicle_motion": True, "forecast_stopped_speed": 1.5}
 """The weight-free decoder options the shipped ``cpu.pt`` is exported with after its training and fit (README, "The
-shipped model"; docs/LEARNING.md, "Other cars at their own velocity" and "A stopped ego stays stopped"); ``pfp-rl
+shipped model"; docs/LEARNING.md, "Other cars at their own velocity" and "A slow ego stays slow"); ``pfp-rl
 demo`` exports its model so too."""
 
 __all__ = ["EGO_CLASS", "PRESET_PARTS", "SHIPPED_DECODER_SWITCHES"]

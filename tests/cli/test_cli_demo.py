@@ -12,7 +12,7 @@ import torch
 
 from pfp_rl.cli import build_parser
 from pfp_rl.cli.train import parse_overrides
-from pfp_rl.config import PFPConfig
+from pfp_rl.config import SHIPPED_DECODER_SWITCHES, PFPConfig
 from pfp_rl.study.demo import DEMO_SIZES
 from pfp_rl.training.checkpoint import load_model
 
@@ -87,7 +87,8 @@ def test_quick_demo_runs_end_to_end(quick_demo):
     assert Path(summary["checkpoint"]) == out / "model.pt"  # the world model + its fit, with the shipped switches
     demo_model, fitted = load_model(summary["checkpoint"]), load_model(out / "forecast" / "checkpoints" / "latest.pt")
     assert demo_model.config.decoder.odometry_controls == "predicted"
-    assert demo_model.config.decoder.vehicle_motion and demo_model.config.decoder.forecast_stopped_speed == 0.5
+    assert demo_model.config.decoder.vehicle_motion
+    assert demo_model.config.decoder.forecast_stopped_speed == SHIPPED_DECODER_SWITCHES["forecast_stopped_speed"]
     assert all(torch.equal(a, b) for a, b in zip(demo_model.state_dict().values(), fitted.state_dict().values()))
     assert "fit_forecast" in summary["seconds"] and "against the last controls'" in proc.stdout
     assert Path(summary["pictures"][0]).exists() and Path(summary["pictures"][0]).with_suffix(".gif").exists()
