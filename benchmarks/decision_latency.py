@@ -44,9 +44,9 @@ from benchmarks.common import base_parser, interleaved, parse, print_table, repe
 from pfp_rl import keys  # noqa: E402
 from pfp_rl.config import PFPConfig  # noqa: E402
 from pfp_rl.envs.highway import make_highway_env  # noqa: E402
-from pfp_rl.models import build_model  # noqa: E402
 from pfp_rl.envs.scene_reward import SceneReward  # noqa: E402
 from pfp_rl.evaluation.drive import make_policy  # noqa: E402
+from pfp_rl.models import build_model  # noqa: E402
 from pfp_rl.policies import ImitationPolicy, PlanningPolicy, action_ranges  # noqa: E402
 from pfp_rl.study import default_checkpoint  # noqa: E402
 from pfp_rl.training.checkpoint import load_model  # noqa: E402

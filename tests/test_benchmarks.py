@@ -23,14 +23,18 @@ OURS = ("train_step", "sampled_futures", "world_model_rollout", "decision_latenc
 def quick_results(tmp_path_factory) -> Path:
     """All our benchmarks, --quick on debug, in one subprocess (one interpreter start and torchrl import)."""
     out = tmp_path_factory.mktemp("bench")
+    _run_benchmark("run_all.py", "--out-dir", str(out), "--only", *OURS)
+    return out
+
+
+def _run_benchmark(script: str, *args: str) -> None:
+    """``benchmarks/SCRIPT --quick --preset debug ARGS`` in a subprocess, one thread; it must exit 0."""
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "run_all.py"), "--quick", "--preset", "debug", "--out-dir",
-         str(out), "--only", *OURS],
+        [sys.executable, str(ROOT / "benchmarks" / script), "--quick", "--preset", "debug", *args],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
         env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")},
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    return out
 
 
 def _load(out: Path, name: str) -> dict:
@@ -111,13 +115,8 @@ def test_decision_latency_json(quick_results):
 @pytest.mark.slow
 def test_decision_latency_times_the_shipped_policies(tmp_path):
     """--shipped times what pfp-rl drive runs with its defaults on the shipped checkpoints, at their image size."""
-    proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "decision_latency.py"), "--quick", "--preset", "debug", "--shipped",
-         "--scenario", "intersection", "--out", str(tmp_path / "decision_latency.json")],
-        cwd=ROOT, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")},
-    )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    _run_benchmark("decision_latency.py", "--shipped", "--scenario", "intersection", "--out",
+                   str(tmp_path / "decision_latency.json"))
     r = _load(tmp_path, "decision_latency")
     assert set(r["latency_s"]) == {"imitation_shipped", "planning_shipped", "env_step"}
     assert r["shipped"] is True and r["preset"] is None
