@@ -142,6 +142,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--forecast-reserve", type=positive_float, default=5.0, metavar="MINUTES",
                    help="minutes of --time-budget kept for --fit-forecast (default 5: the fit takes 3.5-4.2 min on "
                         "one core)")
+    p.add_argument("--forecast-data", nargs="+", default=None, metavar="PATH",
+                   help="with --fit-forecast: more folders the forecast is fitted on, beside --data; the world model "
+                        "never sees them (the shipped recipe adds 200 intersection episodes here)")
     p.add_argument("--forecast-windows", type=positive_int, default=8192,
                    help="--fit-forecast's windows (default 8192)")
     p.add_argument("--forecast-steps", type=positive_int, default=3000,
@@ -184,6 +187,9 @@ def run(args: argparse.Namespace) -> int:
     device = checked_device(args.device)
     out = writable_folder(args.out, "--out")
     budget_s = _training_budget_s(args)
+    if args.forecast_data and not args.fit_forecast:
+        raise ValueError("--forecast-data names the folders --fit-forecast fits the forecast on; add --fit-forecast, "
+                         "or leave --forecast-data out.")
     if args.fit_forecast:  # checked, and its code loaded, before the hour of training
         from pfp_rl.training.distributed import default_device
         from pfp_rl.training.forecast_fit import check_forecastable
@@ -201,8 +207,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"trained {result.step} steps in {result.seconds:.0f} s ({result.stopped}); checkpoint {result.checkpoint}")
     if args.fit_forecast:
         settings = ForecastFitSettings(windows=args.forecast_windows, steps=args.forecast_steps)
-        summary = fit_forecast_run(result.checkpoint, args.data, out / "forecast", settings=settings,
-                                   eval_data=args.eval_data, device=device or default_device(),
+        summary = fit_forecast_run(result.checkpoint, [*args.data, *(args.forecast_data or [])], out / "forecast",
+                                   settings=settings, eval_data=args.eval_data, device=device or default_device(),
                                    progress=not args.no_progress)
         print(describe_fit(summary))
         print(f"the world model and its forecast in {time.monotonic() - started:.0f} s; the model to use: "

@@ -3,6 +3,7 @@ that reads it starts at the last controls' futures, the windows hold what the da
 the last controls cannot make and changes nothing else, and `fit-forecast` (or `train --fit-forecast`, after
 the world model) writes a model that loads."""
 import json
+import shutil
 
 import pytest
 import torch
@@ -147,6 +148,18 @@ def test_cli_train_fit_forecast_trains_the_world_model_then_fits_its_forecast(ti
     assert f"the model to use: {summary['checkpoint']}" in proc.stdout
 
 
+def test_cli_train_fit_forecast_fits_on_forecast_data_too(tiny_intersection, tmp_path, run_cli):
+    more = tmp_path / "more_intersection"
+    shutil.copytree(tiny_intersection, more)
+    out = tmp_path / "run"
+    proc = run_cli("train", "--data", tiny_intersection, "--preset", "debug", *WORLD_MODEL_OPTIONS, "--steps", "2",
+                   "--batch-size", "2", "--pretrain-steps", "2", "--fit-forecast", "--forecast-data", more,
+                   "--forecast-windows", "32", "--forecast-steps", "2", "--out", out, "--no-progress")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads((out / "forecast" / "summary.json").read_text())
+    assert summary["data"] == [str(tiny_intersection), str(more)]  # the forecast's windows come from both
+
+
 @pytest.mark.parametrize("options, message", [
     ((), "decoder.odometry=False"),  # the debug preset's odometry cannot read a forecast
     ((*WORLD_MODEL_OPTIONS, "--time-budget", "4"), "leaves no training time after --forecast-reserve 5"),
@@ -155,4 +168,11 @@ def test_cli_train_fit_forecast_refuses_before_training(tiny_intersection, tmp_p
     proc = run_cli("train", "--data", tiny_intersection, "--preset", "debug", *options, "--steps", "4",
                    "--fit-forecast", "--out", tmp_path / "run", "--no-progress")
     assert proc.returncode == 2 and message in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+def test_cli_train_refuses_forecast_data_without_the_fit(tiny_intersection, tmp_path, run_cli):
+    proc = run_cli("train", "--data", tiny_intersection, "--preset", "debug", "--steps", "2", "--forecast-data",
+                   tiny_intersection, "--out", tmp_path / "run", "--no-progress")
+    assert proc.returncode == 2 and "add --fit-forecast" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
     assert not (tmp_path / "run" / "checkpoints").exists()
