@@ -512,6 +512,10 @@ class TrainConfig:
     pretrain_lr: float | None = None
     """Adam's lr in perception pre-training (None: ``lr``). The shipped recipe pre-trains at 1e-3 and then
     trains at 3e-4, in one run."""
+    pretrain_keep_best: bool = False
+    """Freeze the perception as it was at the pre-training's best held-out single-frame mIoU (measured every
+    ``eval_every`` steps and at the last), not as the last step left it: at a constant rate the curve still swings
+    by a few points between evaluations (docs/LEARNING.md, "The recipe's seeds")."""
     eval_every: int = 500
     checkpoint_every: int = 500
     log_every: int = 50

@@ -51,8 +51,8 @@ PRESET_PARTS: dict[str, dict[str, dict[str, Any]]] = {
         # A CPU budget of an hour, not the paper's 200k steps: lr 1e-3, and 2000 single-frame pre-training
         # steps, where the held-out single-frame mIoU of the stage-1 heads stops rising (0.90 at 1500, 0.92
         # at 2750; docs/LEARNING.md).
-        train=dict(lr=1e-3, batch_size=8, steps=4000, pretrain_steps=2000, eval_every=250, checkpoint_every=250,
-                   log_every=25),
+        train=dict(lr=1e-3, batch_size=8, steps=4000, pretrain_steps=2000, pretrain_keep_best=True, eval_every=250,
+                   checkpoint_every=250, log_every=25),
     ),
     "paper": dict(
         data=dict(image_size=(224, 480), past_frames=5, future_frames=10, control_horizon=5),

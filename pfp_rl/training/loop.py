@@ -345,9 +345,12 @@ def _frozen_perception(model: PFPModel, config: PFPConfig, info: DistInfo, paylo
 
     _reseed(step_seed(tc.seed, info.rank, 0, phase=1))
     # Every rank pre-trains on its own batches; rank 0's weights are then broadcast.
-    pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.pretrain_lr or tc.lr, grad_clip=tc.grad_clip,
-                        device=info.device, callback=on_step, eval_batches=eval_batches if info.is_main else None,
-                        eval_every=tc.eval_every)
+    kept = pretrain_perception(model, sample, steps=tc.pretrain_steps, lr=tc.pretrain_lr or tc.lr,
+                               grad_clip=tc.grad_clip, device=info.device, callback=on_step,
+                               eval_batches=eval_batches if info.is_main else None, eval_every=tc.eval_every,
+                               keep_best=tc.pretrain_keep_best)
+    if "pretrain_kept_step" in kept:
+        loggers.log("pretrain", {k: kept[k] for k in ("pretrain_kept_step", "pretrain_kept_miou")}, tc.pretrain_steps)
     bar.close()
     if info.distributed:
         import torch.distributed as dist

@@ -10,6 +10,8 @@ path (``decoder.present_path``), they are the model's own ``"present_heads"`` an
 """
 from __future__ import annotations
 
+import copy
+
 from typing import Callable
 
 import torch
@@ -121,6 +123,7 @@ def pretrain_perception(
     frames_per_sequence: int = 2,
     eval_batches: list[TensorDictBase] | None = None,
     eval_every: int = 0,
+    keep_best: bool = False,
 ) -> dict[str, float]:
     """Train the perception encoder's semantic branch on single frames, then freeze it.
 
@@ -141,10 +144,13 @@ def pretrain_perception(
             :func:`single_frame_iou` on ``eval_batches`` is added to the callback's losses as
             ``pretrain_miou`` (the pre-training curve), and with a present-flow head its
             :func:`observed_flow_epe` as ``pretrain_flow_epe``.
+        keep_best: with ``eval_batches``, end with the trained parts as they were at the evaluation of the highest
+            ``pretrain_miou`` (the first of equals), not as the last step left them.
 
     Returns:
         The last step's losses, ``{"pretrain_segmentation": ..., "pretrain_depth": ...}`` (summed over
-        the heads, see :func:`_heads`; and ``pretrain_miou`` of the first, with ``eval_batches``).
+        the heads, see :func:`_heads`; and ``pretrain_miou`` of the first, with ``eval_batches``); with
+        ``keep_best``, also ``pretrain_kept_step`` and ``pretrain_kept_miou``, the evaluation it ended with.
     """
     config: PFPConfig = model.config
     encoder = model.parts["perception"]
@@ -158,6 +164,8 @@ def pretrain_perception(
     encoder.train()
     for h, _ in heads:
         h.train()
+    trained = [encoder.semantic, *(h for h, _ in heads), *([flow_head] if flow_head is not None else [])]
+    best: tuple[float, int, list[dict[str, torch.Tensor]]] | None = None  # (mIoU, step, the trained parts' states)
     losses: dict[str, float] = {}
     for step in range(1, steps + 1):
         batch = sample()
@@ -196,8 +204,14 @@ def pretrain_perception(
             losses["pretrain_miou"] = float(single_frame_iou(model, own, eval_batches, stage=stage, device=device)[1])
             if flow_head is not None:
                 losses["pretrain_flow_epe"] = observed_flow_epe(model, eval_batches, device=device)
+            if keep_best and (best is None or losses["pretrain_miou"] > best[0]):
+                best = (losses["pretrain_miou"], step, [copy.deepcopy(part.state_dict()) for part in trained])
         if callback is not None:
             callback(step, losses)
+    if best is not None:
+        for part, state in zip(trained, best[2]):
+            part.load_state_dict(state)
+        losses = {**losses, "pretrain_kept_step": float(best[1]), "pretrain_kept_miou": best[0]}
     if freeze:
         model.freeze_perception()
     return losses

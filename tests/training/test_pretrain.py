@@ -11,6 +11,7 @@ from pfp_rl.config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 from pfp_rl.data.sources import fixed_batches, open_datasets
 from pfp_rl.envs.bev import CLASSES
+from pfp_rl.data.synthetic import random_batch
 from pfp_rl.models import build_model
 from pfp_rl.training.pretrain import pretrain_perception, single_frame_iou
 
@@ -88,3 +89,27 @@ def test_the_calibration_pairs_each_frames_controls_with_the_flow_they_produce(t
     (next_error, next_forward), (last_error, last_forward) = fit(t), fit(t - 1)
     assert next_forward == pytest.approx(expected, rel=0.1) and last_forward == pytest.approx(expected, rel=0.1)
     assert max(next_error, last_error) < fit(t, lagged=True)[0]
+
+
+@pytest.mark.parametrize("keep_best, kept_step", [(True, 2), (False, 4)])
+def test_keep_best_ends_with_the_parts_of_the_best_held_out_miou(monkeypatch, keep_best, kept_step):
+    import copy
+
+    import pfp_rl.training.pretrain as pretrain
+
+    cfg = PFPConfig.preset("debug")
+    model = build_model(cfg)
+    scripted = iter([0.5, 0.9, 0.3, 0.9])  # the best at step 2; step 4 equals it and is not kept
+    monkeypatch.setattr(pretrain, "single_frame_iou", lambda *args, **kwargs: (None, next(scripted)))
+    states = {}
+
+    def remember(step, losses):
+        states[step] = copy.deepcopy(model.parts["perception"].semantic.state_dict())
+
+    losses = pretrain_perception(model, lambda: random_batch(cfg, 2, seed=int(torch.randint(0, 100, ()))), steps=4,
+                                 lr=1e-2, eval_batches=[random_batch(cfg, 2)], eval_every=1, keep_best=keep_best,
+                                 callback=remember)
+    final = model.parts["perception"].semantic.state_dict()
+    assert all(torch.equal(final[k], states[kept_step][k]) for k in final)
+    assert not all(torch.equal(states[2][k], states[4][k]) for k in final)  # the steps did move the weights
+    assert (losses.get("pretrain_kept_step"), losses.get("pretrain_kept_miou")) == ((2.0, 0.9) if keep_best else (None, None))
