@@ -182,14 +182,14 @@ def run(args: argparse.Namespace) -> int:
     from pfp_rl.training.loop import train
 
     started = time.monotonic()
+    if args.forecast_data and not args.fit_forecast:
+        raise ValueError("--forecast-data names the folders --fit-forecast fits the forecast on; add --fit-forecast, "
+                         "or leave --forecast-data out.")
     apply_threads(args.threads)
     config = build_config(args)
     device = checked_device(args.device)
     out = writable_folder(args.out, "--out")
     budget_s = _training_budget_s(args)
-    if args.forecast_data and not args.fit_forecast:
-        raise ValueError("--forecast-data names the folders --fit-forecast fits the forecast on; add --fit-forecast, "
-                         "or leave --forecast-data out.")
     if args.fit_forecast:  # checked, and its code loaded, before the hour of training
         from pfp_rl.training.distributed import default_device
         from pfp_rl.training.forecast_fit import check_forecastable

@@ -515,7 +515,7 @@ class TrainConfig:
     pretrain_keep_best: bool = False
     """Freeze the perception as it was at the pre-training's best held-out single-frame mIoU (measured every
     ``eval_every`` steps and at the last), not as the last step left it: at a constant rate the curve still swings
-    by a few points between evaluations (docs/LEARNING.md, "The recipe's seeds")."""
+    by a few points between evaluations (docs/LEARNING.md, "The recipe's seeds, and the pre-training's best")."""
     eval_every: int = 500
     checkpoint_every: int = 500
     log_every: int = 50

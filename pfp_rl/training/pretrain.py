@@ -11,7 +11,6 @@ path (``decoder.present_path``), they are the model's own ``"present_heads"`` an
 from __future__ import annotations
 
 import copy
-
 from typing import Callable
 
 import torch
@@ -155,16 +154,13 @@ def pretrain_perception(
     config: PFPConfig = model.config
     encoder = model.parts["perception"]
     heads = _heads(model, device)
-    params = list(encoder.semantic.parameters()) + [p for h, _ in heads for p in h.parameters()]
     flow_head = model.parts.get("present_flow")
-    if flow_head is not None:
-        flow_head.train()
-        params += list(flow_head.parameters())
+    trained = [encoder.semantic, *(h for h, _ in heads), *([flow_head] if flow_head is not None else [])]
+    params = [p for part in trained for p in part.parameters()]
     optimizer = torch.optim.Adam(params, lr=lr)
     encoder.train()
-    for h, _ in heads:
-        h.train()
-    trained = [encoder.semantic, *(h for h, _ in heads), *([flow_head] if flow_head is not None else [])]
+    for part in trained[1:]:  # the heads and the flow head; the encoder's train() covered its semantic branch
+        part.train()
     best: tuple[float, int, list[dict[str, torch.Tensor]]] | None = None  # (mIoU, step, the trained parts' states)
     losses: dict[str, float] = {}
     for step in range(1, steps + 1):

@@ -1,6 +1,7 @@
 """Perception pre-training (issue 11): long enough to see every class, the model's own heads kept."""
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -10,8 +11,8 @@ from pfp_rl import keys
 from pfp_rl.config import PFPConfig
 from pfp_rl.data.sampling import SequenceSampler
 from pfp_rl.data.sources import fixed_batches, open_datasets
-from pfp_rl.envs.bev import CLASSES
 from pfp_rl.data.synthetic import random_batch
+from pfp_rl.envs.bev import CLASSES
 from pfp_rl.models import build_model
 from pfp_rl.training.pretrain import pretrain_perception, single_frame_iou
 
@@ -93,8 +94,6 @@ def test_the_calibration_pairs_each_frames_controls_with_the_flow_they_produce(t
 
 @pytest.mark.parametrize("keep_best, kept_step", [(True, 2), (False, 4)])
 def test_keep_best_ends_with_the_parts_of_the_best_held_out_miou(monkeypatch, keep_best, kept_step):
-    import copy
-
     import pfp_rl.training.pretrain as pretrain
 
     cfg = PFPConfig.preset("debug")
@@ -112,4 +111,5 @@ def test_keep_best_ends_with_the_parts_of_the_best_held_out_miou(monkeypatch, ke
     final = model.parts["perception"].semantic.state_dict()
     assert all(torch.equal(final[k], states[kept_step][k]) for k in final)
     assert not all(torch.equal(states[2][k], states[4][k]) for k in final)  # the steps did move the weights
-    assert (losses.get("pretrain_kept_step"), losses.get("pretrain_kept_miou")) == ((2.0, 0.9) if keep_best else (None, None))
+    kept = (losses.get("pretrain_kept_step"), losses.get("pretrain_kept_miou"))
+    assert kept == ((2.0, 0.9) if keep_best else (None, None))
